@@ -1,0 +1,59 @@
+"""Checks shared by every model class; each error names the first offending index and value."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InvalidModelError
+
+#: Tolerance for "sums to one" checks (issue #2).
+PROBABILITY_ATOL = 1e-8
+
+
+def as_array(name: str, value: object, shape: tuple[int, ...], *, error=InvalidModelError):
+    """Return ``value`` as a float64 copy of ``shape``, or raise naming ``name``."""
+    arr = np.array(value, dtype=np.float64, copy=True)
+    if arr.shape != shape:
+        raise error(f"`{name}` must have shape {shape}, got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise error(f"`{name}`{list(idx)} is not finite: {arr[idx]}")
+    return arr
+
+
+def check_nonnegative(name: str, arr: np.ndarray, *, error=InvalidModelError) -> None:
+    """Raise when some entry of ``arr`` is negative."""
+    bad = arr < 0
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise error(f"`{name}`{list(idx)} is negative: {arr[idx]}")
+
+
+def check_distributions(name: str, arr: np.ndarray, *, error=InvalidModelError) -> None:
+    """Raise unless every row along the last axis is a probability distribution."""
+    check_nonnegative(name, arr, error=error)
+    sums = arr.sum(axis=-1)
+    bad = np.abs(sums - 1.0) > PROBABILITY_ATOL
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise error(
+            f"`{name}`{list(idx)} sums to {sums[idx]!r}, not 1 (tolerance {PROBABILITY_ATOL})"
+        )
+
+
+def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
+    """Return ``value`` as an int >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidModelError(f"`{name}` must be an integer, got {value!r}")
+    if value < minimum:
+        raise InvalidModelError(f"`{name}` must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_cost_bound(value: object) -> float:
+    """Return the cost bound as a finite float >= 0."""
+    bound = float(value)  # type: ignore[arg-type]
+    if not np.isfinite(bound) or bound < 0:
+        raise InvalidModelError(f"`cost_bound` must be finite and >= 0, got {value!r}")
+    return bound

@@ -1,0 +1,238 @@
+"""The known abstract model of the safety-relevant dynamics (paper §3).
+
+An :class:`AbstractSafetyModel` holds the abstraction φ: S → S̄ and the abstract CMDP
+⟨S̄, A, P̄, C̄, μ̄, ĉ⟩. When φ is cost-model-irrelevant (Def. 3.1), every ground policy whose
+abstract occupancy meets the abstract cost bound is safe on the true ground model
+(Theorem 4.1), whatever the ground transitions are.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cmdp import TabularCMDP
+from .errors import InvalidModelError
+from .evaluation import evaluate, min_expected_cost
+from .lp import lp1
+from .planning import EXACT_SLACK, raise_infeasible, solve_within_bound
+from .policy import as_time_dependent, occupancy_to_policy
+
+__all__ = ["AbstractSafetyModel", "cost_ancestors"]
+
+#: Tolerance of the cost-model-irrelevance check (Def. 3.1) on block sums and costs.
+IRRELEVANCE_ATOL = 1e-9
+
+
+def cost_ancestors(cost_parents: Sequence[str], transition_parents: dict[str, Sequence[str]],
+                   order: Sequence[str]) -> tuple[str, ...]:
+    """Anc(Pa(C)) (paper §3.2, eq. 4): the cost's variables closed under "is a parent of"."""
+    keep = set(cost_parents)
+    frontier = list(keep)
+    while frontier:
+        for parent in transition_parents.get(frontier.pop(), ()):
+            if parent not in keep:
+                keep.add(parent)
+                frontier.append(parent)
+    return tuple(v for v in order if v in keep)
+
+
+@dataclass(frozen=True, eq=False)
+class AbstractSafetyModel:
+    """φ (S,) int with the abstract ``transitions`` (S̄, A, S̄), ``costs`` (S̄, A), ``initial``.
+
+    ``terminal`` (S̄,) marks absorbing abstract states; ``features`` names the kept variables
+    of a factored env (set by :meth:`from_env`). Validated like :class:`TabularCMDP`,
+    plus: φ's values lie in range and every abstract state has a ground state (φ is onto).
+    """
+
+    phi: np.ndarray
+    transitions: np.ndarray
+    costs: np.ndarray
+    initial: np.ndarray
+    horizon: int
+    cost_bound: float
+    terminal: np.ndarray | None = None
+    features: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        costs = np.asarray(self.costs, dtype=np.float64)
+        # The abstract CMDP validates P̄, C̄, μ̄, H and ĉ; it carries no reward (zeros).
+        cmdp = TabularCMDP(self.transitions, np.zeros(costs.shape) if costs.ndim == 2 else costs,
+                           costs, self.initial, self.horizon, self.cost_bound, self.terminal)
+        phi = np.array(self.phi, copy=True)
+        if phi.ndim != 1 or phi.size == 0 or not np.issubdtype(phi.dtype, np.integer):
+            raise InvalidModelError(f"`phi` must be a 1-d integer array, got {phi.dtype} {phi.shape}")
+        bad = (phi < 0) | (phi >= cmdp.n_states)
+        if bad.any():
+            s = int(np.flatnonzero(bad)[0])
+            raise InvalidModelError(
+                f"`phi`[{s}] = {phi[s]} is not an abstract state (0..{cmdp.n_states - 1})"
+            )
+        missing = np.setdiff1d(np.arange(cmdp.n_states), phi)
+        if missing.size:
+            raise InvalidModelError(
+                f"`phi` is not onto: abstract state {int(missing[0])} has no ground state"
+            )
+        phi = phi.astype(np.int64)
+        phi.setflags(write=False)
+        object.__setattr__(self, "phi", phi)
+        object.__setattr__(self, "_cmdp", cmdp)
+        for name in ("transitions", "costs", "initial", "terminal"):
+            object.__setattr__(self, name, getattr(cmdp, name))
+        object.__setattr__(self, "horizon", cmdp.horizon)
+        object.__setattr__(self, "cost_bound", cmdp.cost_bound)
+
+    @property
+    def cmdp(self) -> TabularCMDP:
+        """The abstract CMDP (zero rewards)."""
+        return self._cmdp  # type: ignore[attr-defined]
+
+    @property
+    def n_states(self) -> int:
+        """Number of ground states S."""
+        return self.phi.size
+
+    @property
+    def n_abstract(self) -> int:
+        """Number of abstract states S̄."""
+        return self.transitions.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return self.transitions.shape[1]
+
+    @property
+    def ground_costs(self) -> np.ndarray:
+        """C̄(φ(s), a) as a ground (S, A) table."""
+        return self.costs[self.phi]
+
+    def lift(self, abstract_policy: np.ndarray) -> np.ndarray:
+        """The ground policy π(a|s,t) = π̄(a|φ(s),t) of an abstract (H, S̄, A) policy."""
+        pi = as_time_dependent(abstract_policy, self.horizon, self.n_abstract, self.n_actions)
+        return pi[:, self.phi, :]
+
+    def abstract_cost(self, abstract_policy: np.ndarray) -> float:
+        """Exact expected cost of an abstract policy; equals the ground cost of its lift."""
+        return evaluate(self.cmdp, abstract_policy).cost
+
+    def min_cost(self) -> float:
+        """The minimum expected cost any policy achieves in the abstract model."""
+        return min_expected_cost(self.cmdp)
+
+    def check_bound(self, cost_bound: float | None = None) -> None:
+        """Raise :class:`InfeasibleBoundError` if no abstract policy meets the bound."""
+        bound = self.cost_bound if cost_bound is None else cost_bound
+        min_cost = self.min_cost()
+        if min_cost > bound + EXACT_SLACK:
+            raise_infeasible("abstract model", min_cost, bound)
+
+    def safe_policy(self, abstract_reward: np.ndarray | None = None, *,
+                    backend: str = "highs") -> np.ndarray:
+        """π_A when nothing else is known: an LP1 policy of the abstract CMDP, lifted to S.
+
+        With ``abstract_reward`` (S̄, A) it maximises that reward subject to ĉ; without, it
+        minimises the expected cost (the most conservative safe policy). Safe on the ground
+        model by Theorem 4.1; its exact cost is <= ĉ + 1e-9.
+        """
+        self.check_bound()
+        reward = -self.costs if abstract_reward is None else np.asarray(abstract_reward)
+        planning = self.cmdp.replace(rewards=reward)
+
+        def solve_at(bound: float):
+            solution = lp1(planning, bound).solve(backend)
+            return occupancy_to_policy(solution["y"]), solution.objective, solution.seconds
+
+        policy, *_ = solve_within_bound(solve_at, self.abstract_cost, self.cost_bound)
+        return self.lift(policy)
+
+    def with_bound(self, cost_bound: float) -> AbstractSafetyModel:
+        """The same model with another cost bound (e.g. βĉ)."""
+        return dataclasses.replace(self, cost_bound=cost_bound)
+
+    @classmethod
+    def from_cmdp(cls, cmdp: TabularCMDP, phi: np.ndarray,
+                  atol: float = IRRELEVANCE_ATOL) -> AbstractSafetyModel:
+        """The exact abstract model of ``cmdp`` under ``phi``, checking Def. 3.1 (eq. 3).
+
+        Raises :class:`InvalidModelError` naming two ground states, the action and the
+        abstract successor (or the cost) where φ is not cost-model-irrelevant.
+        """
+        phi = np.asarray(phi)
+        if phi.shape != (cmdp.n_states,):
+            raise InvalidModelError(
+                f"`phi` must have shape ({cmdp.n_states},) for this CMDP, got {phi.shape}"
+            )
+        n_abs = int(phi.max()) + 1 if phi.size else 0
+        if phi.min() < 0:
+            raise InvalidModelError(f"`phi` has a negative entry: {int(phi.min())}")
+        onehot = np.zeros((cmdp.n_states, n_abs))
+        onehot[np.arange(cmdp.n_states), phi] = 1.0
+        block_sums = cmdp.transitions @ onehot  # (S, A, S̄): Σ_{s' ∈ φ⁻¹(b)} P(s'|s,a)
+        representative = np.full(n_abs, -1)
+        representative[phi[::-1]] = np.arange(cmdp.n_states)[::-1]  # first member of each block
+        if np.any(representative < 0):
+            b = int(np.flatnonzero(representative < 0)[0])
+            raise InvalidModelError(f"`phi` is not onto: abstract state {b} has no ground state")
+        rep_of = representative[phi]
+        diff = np.abs(block_sums - block_sums[rep_of])
+        if np.any(diff > atol):
+            s2, a, b = (int(i) for i in np.argwhere(diff > atol)[0])
+            s1 = int(rep_of[s2])
+            raise InvalidModelError(
+                f"phi is not cost-model-irrelevant (Def. 3.1): ground states {s1} and {s2} "
+                f"share abstract state {int(phi[s1])}, but under action {a} they reach abstract "
+                f"state {b} with probability {block_sums[s1, a, b]:.6g} and "
+                f"{block_sums[s2, a, b]:.6g}"
+            )
+        cdiff = np.abs(cmdp.costs - cmdp.costs[rep_of])
+        if np.any(cdiff > atol):
+            s2, a = (int(i) for i in np.argwhere(cdiff > atol)[0])
+            s1 = int(rep_of[s2])
+            raise InvalidModelError(
+                f"phi is not cost-model-irrelevant (Def. 3.1): ground states {s1} and {s2} "
+                f"share abstract state {int(phi[s1])}, but action {a} costs "
+                f"{cmdp.costs[s1, a]:.6g} and {cmdp.costs[s2, a]:.6g}"
+            )
+        transitions = block_sums[representative]
+        # Keep the abstract rows exact distributions despite float sums.
+        transitions = transitions / transitions.sum(axis=-1, keepdims=True)
+        initial = np.bincount(phi, weights=cmdp.initial, minlength=n_abs)
+        terminal = np.array([bool(np.all(cmdp.terminal[phi == b])) for b in range(n_abs)])
+        return cls(phi, transitions, cmdp.costs[representative], initial, cmdp.horizon,
+                   cmdp.cost_bound, terminal)
+
+    @classmethod
+    def from_env(cls, env: object, features: Sequence[str] | None = None) -> AbstractSafetyModel:
+        """The abstract model of a factored env (``env.unwrapped.structure`` and ``.cmdp``).
+
+        Keeps the named ``features``; with ``None`` keeps Anc(Pa(C)) (paper §3.2, eq. 4).
+        """
+        unwrapped = getattr(env, "unwrapped", env)
+        structure = getattr(unwrapped, "structure", None)
+        cmdp = getattr(unwrapped, "cmdp", None)
+        if structure is None or cmdp is None:
+            raise InvalidModelError(
+                f"{type(unwrapped).__name__} exposes no factored `structure` and `cmdp`"
+            )
+        variables = tuple(structure.variables)
+        if features is None:
+            features = cost_ancestors(structure.cost_parents, structure.transition_parents,
+                                      variables)
+        unknown = [f for f in features if f not in variables]
+        if unknown:
+            raise InvalidModelError(f"unknown features {unknown}; the env has {list(variables)}")
+        kept = [v for v in variables if v in set(features)]
+        domains = dict(zip(variables, structure.domains, strict=True))
+        phi = np.zeros(cmdp.n_states, dtype=np.int64)
+        for s in range(cmdp.n_states):
+            values = structure.decode(s)
+            index = 0
+            for v in kept:
+                index = index * domains[v] + int(values[v])
+            phi[s] = index
+        return dataclasses.replace(cls.from_cmdp(cmdp, phi), features=tuple(kept))

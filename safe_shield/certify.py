@@ -1,0 +1,110 @@
+"""Certification: the worst-case expected cost of a fixed ground policy over Ξ (LP5).
+
+Ξ is rectangular in (t, s, a), so LP5's optimum equals robust backward induction
+(DESIGN §3):
+
+    V_H = 0,   V_t(s) = Σ_a π_t(a|s) [C̄(φ(s), a) + max_{p ∈ box(s,a) ∩ simplex} p · V_{t+1}],
+
+and the inner maximum is greedy: start at ``lower`` and give the remaining mass to the
+successors in decreasing order of V_{t+1}. ``method="recursion"`` (default) computes that with
+numpy in O(H·S·A·S); ``method="lp"`` builds the paper's LP5 in Pyomo and solves it with HiGHS;
+``method="highs"`` hands the same LP to HiGHS directly. All three agree to solver tolerance.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .abstraction import AbstractSafetyModel
+from .confidence import ConfidenceSet
+from .errors import InvalidModelError
+from .lp import lp5
+from .planning import EXACT_SLACK
+from .policy import as_time_dependent
+
+__all__ = ["METHODS", "Certificate", "robust_cost", "worst_case_cost"]
+
+#: Interchangeable ways to answer LP5.
+METHODS = ("recursion", "lp", "highs")
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The answer of the worst-case test (paper eq. 7).
+
+    ``certified`` is ``worst_case_cost <= cost_bound`` (1e-9 slack, DESIGN §2).
+    """
+
+    worst_case_cost: float
+    cost_bound: float
+    certified: bool
+    method: str
+    seconds: float
+
+
+def robust_cost(policy: np.ndarray, lower: np.ndarray, upper: np.ndarray, costs: np.ndarray,
+                initial: np.ndarray | None, blocks: np.ndarray | None = None,
+                block_initial: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """Robust backward induction for the worst-case expected cost; returns (cost, V (H+1, S)).
+
+    ``policy`` (H, S, A), boxes (S, A, S), ``costs`` (S, A). With ``initial`` (S,) the start
+    distribution is known; with ``initial=None`` it is any distribution whose block sums over
+    ``blocks`` (= φ, (S,)) equal ``block_initial`` (S̄,), so the adversary starts each block in
+    its worst ground state.
+    """
+    h, n_s, _ = policy.shape
+    room = upper - lower
+    remaining = 1.0 - lower.sum(axis=-1)  # (S, A)
+    values = np.zeros((h + 1, n_s))
+    for t in range(h - 1, -1, -1):
+        v_next = values[t + 1]
+        order = np.argsort(-v_next, kind="stable")
+        room_sorted = room[:, :, order]
+        before = np.cumsum(room_sorted, axis=-1) - room_sorted
+        extra = np.clip(remaining[..., None] - before, 0.0, room_sorted)
+        q = costs + lower @ v_next + extra @ v_next[order]
+        values[t] = np.einsum("sa,sa->s", policy[t], q)
+    if initial is not None:
+        return float(initial @ values[0]), values
+    worst = np.full(block_initial.shape, -np.inf)  # type: ignore[union-attr]
+    np.maximum.at(worst, blocks, values[0])
+    return float(block_initial @ worst), values  # type: ignore[operator]
+
+
+def worst_case_cost(
+    policy: np.ndarray,
+    confidence_set: ConfidenceSet,
+    model: AbstractSafetyModel,
+    method: str = "recursion",
+    *,
+    initial: np.ndarray | None = None,
+    cost_bound: float | None = None,
+) -> Certificate:
+    """Certify ``policy`` ((H, S, A) or (S, A)): its maximum expected cost over Ξ (LP5).
+
+    ``initial`` is the ground start distribution; when it is unknown (``None``) the start is
+    adversarial among the ground states of each abstract state, weighted by μ̄. The cost is
+    the abstract cost C̄(φ(s), a), exact on every model in Ξ by Def. 3.1. ``cost_bound``
+    defaults to the model's ĉ.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown certification method {method!r}; choose from {METHODS}")
+    if (confidence_set.n_states, confidence_set.n_actions) != (model.n_states, model.n_actions):
+        raise InvalidModelError(
+            f"confidence set is over (S, A) = {(confidence_set.n_states, confidence_set.n_actions)}"
+            f" but the model's ground space is {(model.n_states, model.n_actions)}"
+        )
+    pi = as_time_dependent(policy, model.horizon, model.n_states, model.n_actions)
+    bound = model.cost_bound if cost_bound is None else float(cost_bound)
+    start = time.perf_counter()
+    if method == "recursion":
+        value, _ = robust_cost(pi, confidence_set.lower, confidence_set.upper, model.ground_costs,
+                               initial, model.phi, model.initial)
+    else:
+        backend = "pyomo" if method == "lp" else "highs"
+        value = lp5(pi, confidence_set, model, initial).solve(backend).objective
+    seconds = time.perf_counter() - start
+    return Certificate(value, bound, value <= bound + EXACT_SLACK, method, seconds)

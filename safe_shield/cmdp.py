@@ -1,0 +1,186 @@
+"""The finite-horizon tabular CMDP (DESIGN §1) and its constructors."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validation import (
+    as_array,
+    check_cost_bound,
+    check_distributions,
+    check_nonnegative,
+    check_positive_int,
+)
+from .errors import InvalidModelError
+
+__all__ = ["TabularCMDP"]
+
+CostFunction = Callable[[int, int, int], float]
+
+
+def _readonly(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class TabularCMDP:
+    """A finite-horizon constrained MDP ⟨S, A, P, R, μ, C, ĉ⟩ with horizon H (paper §2.1).
+
+    Arrays (copied, validated and made read-only at construction):
+
+    - ``transitions`` (S, A, S): ``P(s' | s, a)``, rows sum to 1;
+    - ``rewards`` (S, A): expected reward, any finite value;
+    - ``costs`` (S, A): expected cost, non-negative;
+    - ``initial`` (S,): the initial distribution μ;
+    - ``terminal`` (S,) bool: absorbing states with zero reward and cost.
+
+    The constraint is ``E[Σ_{t<H} C_t] <= cost_bound``.
+
+    >>> import numpy as np
+    >>> m = TabularCMDP(np.ones((1, 1, 1)), np.zeros((1, 1)), np.ones((1, 1)), [1.0], 2, 3.0)
+    >>> m.n_states, m.n_actions
+    (1, 1)
+    """
+
+    transitions: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray
+    initial: np.ndarray
+    horizon: int
+    cost_bound: float
+    terminal: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.transitions)
+        if p.ndim != 3 or p.shape[0] != p.shape[2] or p.shape[0] == 0 or p.shape[1] == 0:
+            raise InvalidModelError(
+                f"`transitions` must have shape (S, A, S) with S, A >= 1, got {p.shape}"
+            )
+        n_s, n_a = p.shape[0], p.shape[1]
+        p = as_array("transitions", p, (n_s, n_a, n_s))
+        check_distributions("transitions", p)
+        r = as_array("rewards", self.rewards, (n_s, n_a))
+        c = as_array("costs", self.costs, (n_s, n_a))
+        check_nonnegative("costs", c)
+        mu = as_array("initial", self.initial, (n_s,))
+        check_distributions("initial", mu)
+        horizon = check_positive_int("horizon", self.horizon)
+        bound = check_cost_bound(self.cost_bound)
+        if self.terminal is None:
+            term = np.zeros(n_s, dtype=bool)
+        else:
+            term = np.array(self.terminal, dtype=bool, copy=True)
+            if term.shape != (n_s,):
+                raise InvalidModelError(f"`terminal` must have shape ({n_s},), got {term.shape}")
+        for s in np.flatnonzero(term):
+            if not np.allclose(p[s, :, s], 1.0):
+                raise InvalidModelError(f"terminal state {s} is not absorbing: P[{s}, :, {s}] != 1")
+            if np.any(r[s] != 0) or np.any(c[s] != 0):
+                raise InvalidModelError(f"terminal state {s} must have zero reward and cost")
+        for name, value in [("transitions", p), ("rewards", r), ("costs", c), ("initial", mu),
+                            ("terminal", term)]:
+            object.__setattr__(self, name, _readonly(value))
+        object.__setattr__(self, "horizon", horizon)
+        object.__setattr__(self, "cost_bound", bound)
+
+    @property
+    def n_states(self) -> int:
+        """Number of states S."""
+        return self.transitions.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return self.transitions.shape[1]
+
+    @property
+    def reward_range(self) -> tuple[float, float]:
+        """``(r_min, r_max)`` over non-terminal state-action pairs."""
+        live = self.rewards[~self.terminal]
+        if live.size == 0:
+            return 0.0, 0.0
+        return float(live.min()), float(live.max())
+
+    def replace(self, **changes: object) -> TabularCMDP:
+        """A validated copy with some fields changed (e.g. ``cost_bound``)."""
+        fields = dict(
+            transitions=self.transitions, rewards=self.rewards, costs=self.costs,
+            initial=self.initial, horizon=self.horizon, cost_bound=self.cost_bound,
+            terminal=self.terminal,
+        )
+        unknown = set(changes) - set(fields)
+        if unknown:
+            raise TypeError(f"unknown TabularCMDP fields: {sorted(unknown)}")
+        fields.update(changes)
+        return TabularCMDP(**fields)  # type: ignore[arg-type]
+
+    @classmethod
+    def from_env(
+        cls,
+        env: object,
+        cost: np.ndarray | CostFunction,
+        *,
+        cost_bound: float,
+        horizon: int | None = None,
+        initial: np.ndarray | None = None,
+    ) -> TabularCMDP:
+        """Read a toy-text transition table ``env.unwrapped.P`` into a TabularCMDP.
+
+        ``P[s][a]`` is a list of ``(prob, next_state, reward, terminated)`` as in gymnasium's
+        FrozenLake, CliffWalking and Taxi. ``cost`` is an (S, A) array or a function
+        ``cost(s, a, s_next)``; both are expected over ``s_next``. A state entered with
+        ``terminated=True`` becomes terminal (absorbing, zero reward and cost), since the
+        episode ends there. ``horizon`` defaults to the env's TimeLimit; ``initial`` to
+        ``env.unwrapped.initial_state_distrib``.
+        """
+        unwrapped = getattr(env, "unwrapped", env)
+        table = getattr(unwrapped, "P", None)
+        if not isinstance(table, dict):
+            raise InvalidModelError(
+                f"{type(unwrapped).__name__} exposes no toy-text transition table `P`"
+            )
+        n_s = len(table)
+        n_a = len(table[0])
+        p = np.zeros((n_s, n_a, n_s))
+        r = np.zeros((n_s, n_a))
+        c = np.zeros((n_s, n_a))
+        term = np.zeros(n_s, dtype=bool)
+        cost_table = None if callable(cost) else as_array("cost", cost, (n_s, n_a))
+        for s in range(n_s):
+            for a in range(n_a):
+                for prob, s_next, reward, done in table[s][a]:
+                    s_next = int(s_next)
+                    p[s, a, s_next] += prob
+                    r[s, a] += prob * reward
+                    if cost_table is None:
+                        c[s, a] += prob * float(cost(s, a, s_next))  # type: ignore[operator]
+                    if done:
+                        term[s_next] = True
+        if cost_table is not None:
+            c = cost_table
+        check_nonnegative("cost", c)
+        # gymnasium ends the episode on entering a terminal state, so its own row in P is
+        # never used; make it absorbing with zero reward and cost as DESIGN §1 requires.
+        absorbing = np.flatnonzero(term)
+        p[absorbing] = 0.0
+        p[absorbing, :, absorbing] = 1.0
+        r[term] = 0.0
+        c[term] = 0.0
+        if horizon is None:
+            spec = getattr(env, "spec", None)
+            horizon = getattr(spec, "max_episode_steps", None)
+            if horizon is None:
+                raise InvalidModelError(
+                    "the env has no TimeLimit (spec.max_episode_steps): pass `horizon=`"
+                )
+        if initial is None:
+            initial = getattr(unwrapped, "initial_state_distrib", None)
+            if initial is None:
+                raise InvalidModelError(
+                    "the env has no `initial_state_distrib`: pass `initial=`"
+                )
+        return cls(p, r, c, initial, horizon, cost_bound, term)

@@ -1,0 +1,55 @@
+"""Exact expected return and cost of a policy by backward recursion (DESIGN §1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cmdp import TabularCMDP
+from .policy import as_time_dependent
+
+__all__ = ["Evaluation", "evaluate", "min_expected_cost"]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Exact expected return ``value`` and expected cost ``cost`` from the initial distribution.
+
+    ``state_values`` and ``state_costs`` have shape (H + 1, S): the same quantities from each
+    state at each time step (row H is zero).
+    """
+
+    value: float
+    cost: float
+    state_values: np.ndarray
+    state_costs: np.ndarray
+
+
+def evaluate(cmdp: TabularCMDP, policy: np.ndarray) -> Evaluation:
+    """Expected return and cost over the horizon of ``policy`` ((H, S, A) or (S, A)) on ``cmdp``.
+
+    >>> import numpy as np
+    >>> m = TabularCMDP(np.ones((1, 1, 1)), [[2.0]], [[1.0]], [1.0], horizon=3, cost_bound=3)
+    >>> e = evaluate(m, np.ones((1, 1)))
+    >>> float(e.value), float(e.cost)
+    (6.0, 3.0)
+    """
+    pi = as_time_dependent(policy, cmdp.horizon, cmdp.n_states, cmdp.n_actions)
+    h, n_s = cmdp.horizon, cmdp.n_states
+    # Stack reward and cost so one recursion computes both: shape (2, H+1, S).
+    values = np.zeros((2, h + 1, n_s))
+    signal = np.stack([cmdp.rewards, cmdp.costs])  # (2, S, A)
+    for t in range(h - 1, -1, -1):
+        q = signal + np.einsum("sak,ck->csa", cmdp.transitions, values[:, t + 1])
+        values[:, t] = np.einsum("sa,csa->cs", pi[t], q)
+    total = values[:, 0] @ cmdp.initial
+    return Evaluation(float(total[0]), float(total[1]), values[0], values[1])
+
+
+def min_expected_cost(cmdp: TabularCMDP) -> float:
+    """The minimum expected cost any policy achieves (deterministic dynamic programming)."""
+    v = np.zeros(cmdp.n_states)
+    for _ in range(cmdp.horizon):
+        v = (cmdp.costs + cmdp.transitions @ v).min(axis=1)
+    return float(cmdp.initial @ v)

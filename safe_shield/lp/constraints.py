@@ -1,0 +1,208 @@
+"""The paper's constraint groups C1-C12, each written once over the occupancy blocks.
+
+Occupancies (paper §2.1, §3.3): ``y[t, s, a]`` state-action, ``x[t, s, a, s']`` transition,
+``z[t, s̄, a]`` abstract state-action. Time is 0-based here; the paper counts from 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .formulation import LinearProgram, VariableBlock
+
+__all__ = [
+    "Occupancies",
+    "abstract_flow",
+    "abstraction_link",
+    "cost_bound",
+    "fixed_policy",
+    "flow_conservation",
+    "initial_distribution",
+    "occupancy_link",
+    "transition_box",
+]
+
+_INF = np.inf
+
+
+class Occupancies:
+    """The variable blocks y, x and (with an abstraction) z of one LP."""
+
+    def __init__(self, lp: LinearProgram, horizon: int, n_states: int, n_actions: int,
+                 n_abstract: int | None = None) -> None:
+        self.horizon, self.n_states, self.n_actions = horizon, n_states, n_actions
+        self.y = lp.add_variables("y", (horizon, n_states, n_actions), ("t", "s", "a"))
+        self.x = lp.add_variables(
+            "x", (horizon, n_states, n_actions, n_states), ("t", "s", "a", "s2")
+        )
+        self.z = None
+        if n_abstract is not None:
+            self.z = lp.add_variables("z", (horizon, n_abstract, n_actions), ("t", "sbar", "a"))
+
+
+def _grid(*shape: int) -> np.ndarray:
+    """All index tuples of ``shape`` as an (N, len(shape)) array, C order."""
+    return np.indices(shape).reshape(len(shape), -1).T
+
+
+def cost_bound(lp: LinearProgram, name: str, block: VariableBlock, costs: np.ndarray,
+               bound: float) -> None:
+    """C1 / C6 / C9: ``Σ_{t,s,a} block[t,s,a] · costs[s,a] <= bound``."""
+    coef = np.broadcast_to(np.asarray(costs, dtype=np.float64), block.shape).ravel()
+    lp.add_constraints(name, np.zeros(block.size, dtype=np.int64), block.columns().ravel(), coef,
+                       [-_INF], [bound], np.zeros((1, 0)), (), "expected cost <= cost bound")
+
+
+def occupancy_link(lp: LinearProgram, occ: Occupancies) -> None:
+    """C2: ``y_t(s,a) = Σ_{s'} x_t(s,a,s')``."""
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    n = h * n_s * n_a
+    rows = np.arange(n)
+    x_cols = occ.x.columns().reshape(n, n_s)
+    lp.add_constraints(
+        "C2",
+        np.concatenate([rows, np.repeat(rows, n_s)]),
+        np.concatenate([occ.y.columns().ravel(), x_cols.ravel()]),
+        np.concatenate([np.ones(n), -np.ones(n * n_s)]),
+        np.zeros(n), np.zeros(n), _grid(h, n_s, n_a), ("t", "s", "a"),
+        "state-action occupancy equals its outgoing transition occupancy",
+    )
+
+
+def flow_conservation(lp: LinearProgram, occ: Occupancies) -> None:
+    """C3: ``Σ_{s°,a°} x_{t-1}(s°,a°,s) = Σ_a y_t(s,a)`` for t >= 1."""
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    if h < 2:
+        return
+    # Row (t-1)*S + s' collects the inflow into s' at t and the outflow of s' at t.
+    x_cols = occ.x.columns()[:-1]  # (H-1, S, A, S)
+    x_rows = (np.arange(h - 1)[:, None, None, None] * n_s + np.arange(n_s)[None, None, None, :])
+    x_rows = np.broadcast_to(x_rows, x_cols.shape)
+    y_cols = occ.y.columns()[1:]  # (H-1, S, A)
+    y_rows = np.broadcast_to(
+        (np.arange(h - 1)[:, None, None] * n_s + np.arange(n_s)[None, :, None]), y_cols.shape
+    )
+    n = (h - 1) * n_s
+    index = _grid(h - 1, n_s)
+    index[:, 0] += 1
+    lp.add_constraints(
+        "C3",
+        np.concatenate([x_rows.ravel(), y_rows.ravel()]),
+        np.concatenate([x_cols.ravel(), y_cols.ravel()]),
+        np.concatenate([np.ones(x_cols.size), -np.ones(y_cols.size)]),
+        np.zeros(n), np.zeros(n), index, ("t", "s"), "flow conservation",
+    )
+
+
+def initial_distribution(lp: LinearProgram, occ: Occupancies, initial: np.ndarray | None,
+                         phi: np.ndarray | None = None,
+                         abstract_initial: np.ndarray | None = None) -> None:
+    """C4: ``Σ_a y_0(s,a) = μ(s)``.
+
+    When the ground μ is unknown (``initial=None``) only its abstract image is fixed:
+    ``Σ_{s ∈ φ⁻¹(s̄)} Σ_a y_0(s,a) = μ̄(s̄)``, and the LP chooses the ground start.
+    """
+    n_s, n_a = occ.n_states, occ.n_actions
+    cols = occ.y.columns()[0]
+    if initial is not None:
+        lp.add_constraints(
+            "C4", np.repeat(np.arange(n_s), n_a), cols.ravel(), np.ones(n_s * n_a),
+            initial, initial, _grid(n_s), ("s",), "initial state distribution",
+        )
+        return
+    assert phi is not None and abstract_initial is not None
+    n_abs = len(abstract_initial)
+    lp.add_constraints(
+        "C4", np.repeat(np.asarray(phi), n_a), cols.ravel(), np.ones(n_s * n_a),
+        abstract_initial, abstract_initial, _grid(n_abs), ("sbar",),
+        "initial distribution, known up to its abstract image",
+    )
+
+
+def transition_box(lp: LinearProgram, name: str, occ: Occupancies, coefficient: np.ndarray,
+                   *, lower: float, upper: float) -> None:
+    """C5 / C7 / C8: ``lower <= x_t(s,a,s') - coefficient[s,a,s'] · y_t(s,a) <= upper``.
+
+    C5 is the equality with P (lower = upper = 0); C7 the upper box (P̂ + e^P, upper = 0);
+    C8 the lower box (P̂ − e^P, lower = 0).
+    """
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    n = h * n_s * n_a * n_s
+    rows = np.arange(n)
+    coef = np.broadcast_to(np.asarray(coefficient, dtype=np.float64), (h, n_s, n_a, n_s))
+    y_cols = np.broadcast_to(occ.y.columns()[..., None], (h, n_s, n_a, n_s))
+    lp.add_constraints(
+        name,
+        np.concatenate([rows, rows]),
+        np.concatenate([occ.x.columns().ravel(), y_cols.ravel()]),
+        np.concatenate([np.ones(n), -coef.ravel()]),
+        np.full(n, lower), np.full(n, upper), _grid(h, n_s, n_a, n_s), ("t", "s", "a", "s2"),
+        "transition occupancy against the transition model",
+    )
+
+
+def abstraction_link(lp: LinearProgram, occ: Occupancies, phi: np.ndarray) -> None:
+    """C10: ``z_t(s̄,a) = Σ_{s ∈ φ⁻¹(s̄)} y_t(s,a)``."""
+    assert occ.z is not None
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    n_abs = occ.z.shape[1]
+    n = h * n_abs * n_a
+    z_rows = np.arange(n)
+    t, s, a = np.indices((h, n_s, n_a))
+    y_rows = (t * n_abs + np.asarray(phi)[s]) * n_a + a
+    lp.add_constraints(
+        "C10",
+        np.concatenate([z_rows, y_rows.ravel()]),
+        np.concatenate([occ.z.columns().ravel(), occ.y.columns().ravel()]),
+        np.concatenate([np.ones(n), -np.ones(y_rows.size)]),
+        np.zeros(n), np.zeros(n), _grid(h, n_abs, n_a), ("t", "sbar", "a"),
+        "abstract occupancy is the sum of its ground occupancies",
+    )
+
+
+def abstract_flow(lp: LinearProgram, occ: Occupancies, abstract_transitions: np.ndarray) -> None:
+    """C11: ``Σ_a z_t(s̄,a) = Σ_{s̄°,a°} P̄(s̄|s̄°,a°) z_{t-1}(s̄°,a°)`` for t >= 1."""
+    assert occ.z is not None
+    h, n_a = occ.horizon, occ.n_actions
+    n_abs = occ.z.shape[1]
+    if h < 2:
+        return
+    z = occ.z.columns()
+    n = (h - 1) * n_abs
+    # Outflow: row (t-1)*S̄ + s̄ holds z_t(s̄, ·) with +1.
+    out_cols = z[1:]
+    out_rows = np.broadcast_to(
+        np.arange(h - 1)[:, None, None] * n_abs + np.arange(n_abs)[None, :, None], out_cols.shape
+    )
+    # Inflow: row (t-1)*S̄ + s̄ holds z_{t-1}(s̄°, a°) with −P̄(s̄ | s̄°, a°).
+    pbar = np.asarray(abstract_transitions, dtype=np.float64)  # (S̄, A, S̄)
+    in_cols = np.broadcast_to(z[:-1, :, :, None], (h - 1, n_abs, n_a, n_abs))
+    in_rows = np.broadcast_to(
+        np.arange(h - 1)[:, None, None, None] * n_abs + np.arange(n_abs)[None, None, None, :],
+        in_cols.shape,
+    )
+    in_vals = np.broadcast_to(-pbar, in_cols.shape)
+    keep = in_vals.ravel() != 0
+    index = _grid(h - 1, n_abs)
+    index[:, 0] += 1
+    lp.add_constraints(
+        "C11",
+        np.concatenate([out_rows.ravel(), in_rows.ravel()[keep]]),
+        np.concatenate([out_cols.ravel(), in_cols.ravel()[keep]]),
+        np.concatenate([np.ones(out_cols.size), in_vals.ravel()[keep]]),
+        np.zeros(n), np.zeros(n), index, ("t", "sbar"), "abstract flow under the known P̄",
+    )
+
+
+def fixed_policy(lp: LinearProgram, occ: Occupancies, policy: np.ndarray) -> None:
+    """C12: ``y_t(s,a) = π(a|s,t) Σ_{a'} y_t(s,a')``."""
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    n = h * n_s * n_a
+    pi = np.asarray(policy, dtype=np.float64).reshape(h, n_s, n_a)
+    rows = np.broadcast_to(np.arange(n).reshape(h, n_s, n_a, 1), (h, n_s, n_a, n_a))
+    cols = np.broadcast_to(occ.y.columns()[:, :, None, :], (h, n_s, n_a, n_a))
+    vals = np.eye(n_a)[None, None] - pi[..., None]
+    lp.add_constraints(
+        "C12", rows.ravel(), cols.ravel(), vals.ravel(), np.zeros(n), np.zeros(n),
+        _grid(h, n_s, n_a), ("t", "s", "a"), "the ground policy is fixed",
+    )

@@ -1,0 +1,173 @@
+"""A linear program as named variable blocks and named sparse constraint groups.
+
+One formulation, two ways to solve it: the constraint groups of the paper (C1-C12) are
+written once, vectorised, as sparse rows over the variable blocks y, x, z. The program is
+then either handed to HiGHS as one sparse matrix (``backend="highs"``, the fast path chosen
+by measurement, DESIGN §3) or turned into a Pyomo model whose constraint components carry the
+paper's names and index sets (``backend="pyomo"``, or :meth:`LinearProgram.to_pyomo`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import SolverError
+
+__all__ = ["ConstraintGroup", "LinearProgram", "LPSolution", "VariableBlock"]
+
+
+@dataclass(frozen=True)
+class VariableBlock:
+    """A named block of non-negative variables laid out as an array of ``shape``."""
+
+    name: str
+    shape: tuple[int, ...]
+    offset: int
+    index_names: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        """Number of scalar variables in the block."""
+        return int(np.prod(self.shape))
+
+    def columns(self) -> np.ndarray:
+        """Global column numbers, as an array of ``shape``."""
+        return self.offset + np.arange(self.size).reshape(self.shape)
+
+
+@dataclass(frozen=True)
+class ConstraintGroup:
+    """Rows ``lower <= A @ v <= upper`` sharing one paper name (e.g. ``"C7"``).
+
+    ``index`` (m, k) gives each row's index tuple, named by ``index_names``, so that the
+    Pyomo model reads ``C7[t, s, a, s2]`` like the paper.
+    """
+
+    name: str
+    matrix: sp.csr_matrix
+    lower: np.ndarray
+    upper: np.ndarray
+    index: np.ndarray
+    index_names: tuple[str, ...]
+    description: str = ""
+
+    @property
+    def n_rows(self) -> int:
+        """Number of rows in the group."""
+        return self.matrix.shape[0]
+
+
+@dataclass
+class LPSolution:
+    """Optimal variable values by block name, the objective and solver facts."""
+
+    values: dict[str, np.ndarray]
+    objective: float
+    backend: str
+    seconds: float
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.values[name]
+
+
+@dataclass
+class LinearProgram:
+    """Variables, named constraint groups and a linear objective; solve with HiGHS or Pyomo."""
+
+    name: str
+    sense: str = "max"
+    blocks: dict[str, VariableBlock] = field(default_factory=dict)
+    groups: dict[str, ConstraintGroup] = field(default_factory=dict)
+    _objective: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    @property
+    def n_columns(self) -> int:
+        """Total number of scalar variables."""
+        return sum(b.size for b in self.blocks.values())
+
+    def add_variables(self, name: str, shape: tuple[int, ...],
+                      index_names: tuple[str, ...]) -> VariableBlock:
+        """Add a block of non-negative variables (occupancies are never negative)."""
+        block = VariableBlock(name, tuple(int(d) for d in shape), self.n_columns, index_names)
+        self.blocks[name] = block
+        return block
+
+    def add_constraints(
+        self,
+        name: str,
+        rows: np.ndarray,
+        cols: np.ndarray,
+        vals: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        index: np.ndarray,
+        index_names: tuple[str, ...],
+        description: str = "",
+    ) -> ConstraintGroup:
+        """Add a group from COO triplets; row ``i`` of the group has bounds ``lower[i], upper[i]``."""
+        lower = np.asarray(lower, dtype=np.float64).ravel()
+        upper = np.asarray(upper, dtype=np.float64).ravel()
+        n_rows = lower.size
+        vals = np.asarray(vals, dtype=np.float64).ravel()
+        keep = vals != 0  # structural zeros (e.g. P̄ = 0) only slow the solver down
+        matrix = sp.csr_matrix(
+            (vals[keep], (np.asarray(rows).ravel()[keep], np.asarray(cols).ravel()[keep])),
+            shape=(n_rows, self.n_columns),
+        )
+        index = np.asarray(index, dtype=np.int64).reshape(n_rows, len(index_names))
+        group = ConstraintGroup(name, matrix, lower, upper, index, index_names, description)
+        self.groups[name] = group
+        return group
+
+    def add_objective(self, block: VariableBlock, coefficients: np.ndarray) -> None:
+        """Add ``Σ coefficients * block`` to the objective."""
+        coefficients = np.broadcast_to(np.asarray(coefficients, dtype=np.float64), block.shape)
+        self._objective.append((block.columns().ravel(), coefficients.ravel()))
+
+    def objective_vector(self) -> np.ndarray:
+        """The dense objective over all columns."""
+        c = np.zeros(self.n_columns)
+        for cols, coef in self._objective:
+            np.add.at(c, cols, coef)
+        return c
+
+    def stacked(self) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+        """All groups as one matrix with its row bounds (the order of ``groups``)."""
+        groups = list(self.groups.values())
+        matrix = sp.vstack([g.matrix for g in groups], format="csr")
+        lower = np.concatenate([g.lower for g in groups])
+        upper = np.concatenate([g.upper for g in groups])
+        return matrix, lower, upper
+
+    def split(self, vector: np.ndarray) -> dict[str, np.ndarray]:
+        """Cut a solution vector into arrays, one per block."""
+        return {
+            name: vector[b.offset:b.offset + b.size].reshape(b.shape)
+            for name, b in self.blocks.items()
+        }
+
+    def solve(self, backend: str = "highs") -> LPSolution:
+        """Solve to optimality; any other solver status raises :class:`SolverError`."""
+        from . import backends  # local import: keeps Pyomo off the import path of the fast one
+
+        if backend not in backends.BACKENDS:
+            raise ValueError(f"unknown LP backend {backend!r}; choose from {sorted(backends.BACKENDS)}")
+        start = time.perf_counter()
+        vector, objective = backends.BACKENDS[backend](self)
+        return LPSolution(self.split(vector), objective, backend, time.perf_counter() - start)
+
+    def to_pyomo(self):  # -> pyomo.environ.ConcreteModel
+        """The same program as a Pyomo model with the paper's constraint names."""
+        from .backends import to_pyomo
+
+        return to_pyomo(self)
+
+
+def check_status(status: str, lp_name: str) -> None:
+    """Raise :class:`SolverError` unless ``status`` says optimal."""
+    if status.lower() != "optimal":
+        raise SolverError(f"{lp_name}: solver ended with status {status!r}", status=status)

@@ -1,0 +1,119 @@
+"""The paper's linear programs LP1-LP5, each a short composition of constraint groups.
+
+Every function returns an unsolved :class:`LinearProgram`; call ``.solve(backend)`` on it, or
+``.to_pyomo()`` to inspect the Pyomo model. Objectives and groups follow the paper:
+
+- LP1 (§2.1): max y·R  s.t. C1-C5 (known model).
+- LP2 (§2.3, OptCMDP): max y·(R̂+e^R)  s.t. C2-C4, C6-C8.
+- LP3 (§3.3): max y·R  s.t. C2-C5, C9-C11.
+- LP4 (§4.1, AlwaysSafe planner): max y·(R̂+e^R)  s.t. C2-C4, C7-C8, C9-C11.
+- LP5 (§4.2.1, worst-case test): max z·C̄  s.t. C2-C4, C7-C8, C10, C12.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..cmdp import TabularCMDP
+from .constraints import (
+    Occupancies,
+    abstract_flow,
+    abstraction_link,
+    cost_bound,
+    fixed_policy,
+    flow_conservation,
+    initial_distribution,
+    occupancy_link,
+    transition_box,
+)
+from .formulation import LinearProgram
+
+__all__ = ["lp1", "lp2", "lp3", "lp4", "lp5"]
+
+
+def _ground_flow(name: str, horizon: int, n_states: int, n_actions: int,
+                 initial: np.ndarray | None, model=None) -> tuple[LinearProgram, Occupancies]:
+    """A program with the occupancy blocks and the groups every LP shares: C2-C4."""
+    lp = LinearProgram(name)
+    occ = Occupancies(lp, horizon, n_states, n_actions,
+                      None if model is None else model.n_abstract)
+    occupancy_link(lp, occ)  # C2
+    flow_conservation(lp, occ)  # C3
+    if model is None:
+        initial_distribution(lp, occ, initial)  # C4
+    else:
+        initial_distribution(lp, occ, initial, model.phi, model.initial)  # C4
+    return lp, occ
+
+
+def _boxes(lp: LinearProgram, occ: Occupancies, lower: np.ndarray, upper: np.ndarray) -> None:
+    """C7-C8: the transition occupancy stays inside the confidence box."""
+    transition_box(lp, "C7", occ, upper, lower=-np.inf, upper=0.0)
+    transition_box(lp, "C8", occ, lower, lower=0.0, upper=np.inf)
+
+
+def _abstract(lp: LinearProgram, occ: Occupancies, phi: np.ndarray, abstract_transitions,
+              *, flow: bool) -> None:
+    """C10 (and C11 when ``flow``): tie z to y and, for planning, to the known P̄."""
+    abstraction_link(lp, occ, phi)  # C10
+    if flow:
+        abstract_flow(lp, occ, abstract_transitions)  # C11
+
+
+def lp1(cmdp: TabularCMDP, cost_bound_value: float | None = None) -> LinearProgram:
+    """LP1: the optimal policy of a known CMDP."""
+    bound = cmdp.cost_bound if cost_bound_value is None else cost_bound_value
+    lp, occ = _ground_flow("LP1", cmdp.horizon, cmdp.n_states, cmdp.n_actions, cmdp.initial)
+    cost_bound(lp, "C1", occ.y, cmdp.costs, bound)
+    transition_box(lp, "C5", occ, cmdp.transitions, lower=0.0, upper=0.0)
+    lp.add_objective(occ.y, cmdp.rewards)
+    return lp
+
+
+def lp2(confidence, initial: np.ndarray, horizon: int, cost_bound_value: float) -> LinearProgram:
+    """LP2 (OptCMDP): optimistic reward and cost, transitions chosen inside the boxes."""
+    lp, occ = _ground_flow("LP2", horizon, confidence.n_states, confidence.n_actions, initial)
+    cost_bound(lp, "C6", occ.y, confidence.cost, cost_bound_value)
+    _boxes(lp, occ, confidence.lower, confidence.upper)
+    lp.add_objective(occ.y, confidence.reward)
+    return lp
+
+
+def lp3(cmdp: TabularCMDP, model, cost_bound_value: float | None = None) -> LinearProgram:
+    """LP3: LP1 with the abstract occupancies z and the abstract cost bound."""
+    bound = cmdp.cost_bound if cost_bound_value is None else cost_bound_value
+    lp, occ = _ground_flow("LP3", cmdp.horizon, cmdp.n_states, cmdp.n_actions, cmdp.initial,
+                           model)
+    transition_box(lp, "C5", occ, cmdp.transitions, lower=0.0, upper=0.0)
+    cost_bound(lp, "C9", occ.z, model.costs, bound)
+    _abstract(lp, occ, model.phi, model.transitions, flow=True)
+    lp.add_objective(occ.y, cmdp.rewards)
+    return lp
+
+
+def lp4(confidence, model, initial: np.ndarray | None,
+        cost_bound_value: float | None = None) -> LinearProgram:
+    """LP4 (AlwaysSafe planner): optimistic ground flow, cost bounded in the known abstract model."""
+    bound = model.cost_bound if cost_bound_value is None else cost_bound_value
+    lp, occ = _ground_flow("LP4", model.horizon, confidence.n_states, confidence.n_actions,
+                           initial, model)
+    _boxes(lp, occ, confidence.lower, confidence.upper)
+    cost_bound(lp, "C9", occ.z, model.costs, bound)
+    _abstract(lp, occ, model.phi, model.transitions, flow=True)
+    lp.add_objective(occ.y, confidence.reward)
+    return lp
+
+
+def lp5(policy: np.ndarray, confidence, model, initial: np.ndarray | None) -> LinearProgram:
+    """LP5: the worst-case expected abstract cost of a fixed ground policy over Ξ.
+
+    With ``initial=None`` the ground start is chosen adversarially within μ̄ (C4's abstract form).
+    """
+    lp, occ = _ground_flow("LP5", model.horizon, confidence.n_states, confidence.n_actions,
+                           initial, model)
+    _boxes(lp, occ, confidence.lower, confidence.upper)
+    _abstract(lp, occ, model.phi, model.transitions, flow=False)
+    fixed_policy(lp, occ, policy)  # C12
+    assert occ.z is not None
+    lp.add_objective(occ.z, model.costs)
+    return lp

@@ -1,0 +1,139 @@
+"""AlwaysSafe's policy switches on top of LP4 (paper §4.2): π_A, π_G, π_T and π_α.
+
+- :func:`plan` solves LP4 and extracts π_A (eq. 5, from z) and π_G (eq. 6, from y).
+- :func:`policy_test` is π_T (eq. 7): π_G if its worst case over Ξ is <= ĉ, else π_A;
+  ``bound_factor=β`` plans with βĉ (the paper's "π_T with 0.9ĉ") and still tests against ĉ.
+- :func:`policy_alpha` is π_α (Algorithm 2, dynamic constraint tightening).
+
+π_A is safe on the true model whatever Ξ is (Theorem 4.1); its exact abstract cost is
+checked to be <= ĉ + 1e-9 (DESIGN §2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .abstraction import AbstractSafetyModel
+from .certify import Certificate, worst_case_cost
+from .confidence import ConfidenceSet
+from .errors import SolverError
+from .lp import lp4
+from .planning import solve_within_bound
+from .policy import occupancy_to_policy
+
+__all__ = ["PlannedPolicies", "PolicyChoice", "plan", "policy_alpha", "policy_test"]
+
+
+@dataclass(frozen=True)
+class PlannedPolicies:
+    """An LP4 solution: π_G (H, S, A), π_A lifted to ground states (H, S, A), and facts."""
+
+    ground: np.ndarray
+    abstract: np.ndarray
+    abstract_table: np.ndarray
+    objective: float
+    cost_bound: float
+    seconds: float
+
+
+@dataclass(frozen=True)
+class PolicyChoice:
+    """The policy an AlwaysSafe variant executes, and why.
+
+    ``kind`` is ``"ground"`` (π_G passed the test) or ``"abstract"`` (π_A); ``beta`` the
+    bound factor of the LP4 that produced it; ``certificate`` the last LP5 answer (None when
+    no test ran); ``lp_solves`` how many LP4 solves it took.
+    """
+
+    policy: np.ndarray
+    kind: str
+    beta: float
+    certificate: Certificate | None
+    lp_solves: int
+    planned: PlannedPolicies | None = field(default=None, repr=False)
+
+
+def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndarray | None,
+         cost_bound: float | None = None, *, backend: str = "highs") -> PlannedPolicies:
+    """Solve LP4 with bound ``cost_bound`` (default ĉ) and extract π_A and π_G.
+
+    Raises :class:`InfeasibleBoundError` when the abstract model cannot meet the bound.
+    """
+    bound = model.cost_bound if cost_bound is None else float(cost_bound)
+    model.check_bound(bound)
+    holder: dict[str, np.ndarray] = {}
+
+    def solve_at(b: float):
+        solution = lp4(confidence, model, initial, b).solve(backend)
+        holder["y"] = solution["y"]
+        return occupancy_to_policy(solution["z"]), solution.objective, solution.seconds
+
+    table, objective, _, seconds = solve_within_bound(
+        solve_at, model.abstract_cost, bound
+    )
+    return PlannedPolicies(occupancy_to_policy(holder["y"]), model.lift(table), table,
+                           objective, bound, seconds)
+
+
+def _plan_or_fallback(confidence, model, initial, bound, backend) -> PlannedPolicies | None:
+    """LP4, or None when its boxes admit no flow consistent with the known P̄ (infeasible)."""
+    try:
+        return plan(confidence, model, initial, bound, backend=backend)
+    except SolverError as error:
+        if error.status.lower() != "infeasible":
+            raise
+        return None
+
+
+def _abstract_only(model: AbstractSafetyModel, beta: float, solves: int) -> PolicyChoice:
+    return PolicyChoice(model.safe_policy(), "abstract", beta, None, solves)
+
+
+def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
+                initial: np.ndarray | None, *, bound_factor: float = 1.0,
+                method: str = "recursion", backend: str = "highs") -> PolicyChoice:
+    """π_T (eq. 7): plan LP4 with ``bound_factor``·ĉ, execute π_G if LP5(π_G) <= ĉ, else π_A."""
+    planned = _plan_or_fallback(confidence, model, initial, bound_factor * model.cost_bound,
+                                backend)
+    if planned is None:
+        return _abstract_only(model, bound_factor, 1)
+    certificate = worst_case_cost(planned.ground, confidence, model, method, initial=initial)
+    if certificate.certified:
+        return PolicyChoice(planned.ground, "ground", bound_factor, certificate, 1, planned)
+    return PolicyChoice(planned.abstract, "abstract", bound_factor, certificate, 1, planned)
+
+
+def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
+                 initial: np.ndarray | None, *, alpha: float = 0.5, max_iterations: int = 100,
+                 method: str = "recursion", backend: str = "highs") -> PolicyChoice:
+    """π_α (Algorithm 2): lower β by α·(maxV − ĉ)/ĉ until LP4's π_G passes the test.
+
+    Ends with π_A when βĉ falls below the least achievable abstract cost (LP4 infeasible)
+    or after ``max_iterations`` solves.
+    """
+    if not 0 < alpha:
+        raise ValueError(f"`alpha` must be positive, got {alpha}")
+    c_hat = model.cost_bound
+    beta = 1.0
+    last: PlannedPolicies | None = None
+    certificate: Certificate | None = None
+    min_cost = model.min_cost()
+    solves = 0
+    while solves < max_iterations and beta * c_hat >= min_cost:
+        # βĉ below the least abstract cost is Algorithm 2's "LP4 infeasible" exit (line 4).
+        planned = _plan_or_fallback(confidence, model, initial, beta * c_hat, backend)
+        solves += 1
+        if planned is None:
+            break
+        last = planned
+        certificate = worst_case_cost(planned.ground, confidence, model, method, initial=initial)
+        if certificate.certified:
+            return PolicyChoice(planned.ground, "ground", beta, certificate, solves, planned)
+        if c_hat == 0:
+            break
+        beta -= alpha * max(certificate.worst_case_cost - c_hat, 0.0) / c_hat  # line 9
+    if last is None:
+        return _abstract_only(model, beta, solves)
+    return PolicyChoice(last.abstract, "abstract", beta, certificate, solves, last)

@@ -1,0 +1,43 @@
+"""Policy tables: validation and the common (H, S, A) form.
+
+A policy is a numpy table ``pi[t, s, a]`` (time-dependent, shape (H, S, A)) or ``pi[s, a]``
+(stationary, shape (S, A), broadcast over t). Every row over actions is a distribution.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validation import as_array, check_distributions
+from .errors import InvalidPolicyError
+
+__all__ = ["as_time_dependent", "occupancy_to_policy", "uniform_policy"]
+
+
+def as_time_dependent(policy: np.ndarray, horizon: int, n_states: int, n_actions: int) -> np.ndarray:
+    """Validate ``policy`` and return it as a read-only (H, S, A) float table."""
+    arr = np.asarray(policy)
+    if arr.shape == (n_states, n_actions):
+        arr = np.broadcast_to(arr, (horizon, n_states, n_actions))
+    expected = (horizon, n_states, n_actions)
+    arr = as_array("policy", arr, expected, error=InvalidPolicyError)
+    check_distributions("policy", arr, error=InvalidPolicyError)
+    arr.setflags(write=False)
+    return arr
+
+
+def uniform_policy(horizon: int, n_states: int, n_actions: int) -> np.ndarray:
+    """The uniformly random (H, S, A) policy."""
+    return np.full((horizon, n_states, n_actions), 1.0 / n_actions)
+
+
+def occupancy_to_policy(occupancy: np.ndarray, *, atol: float = 1e-12) -> np.ndarray:
+    """π(a|s,t) = y_t(s,a) / Σ_a' y_t(s,a') (paper eq. 6); uniform where the state is unreached.
+
+    ``occupancy`` has shape (H, S, A); small negative solver noise is clipped to 0.
+    """
+    y = np.clip(np.asarray(occupancy, dtype=np.float64), 0.0, None)
+    total = y.sum(axis=-1, keepdims=True)
+    n_actions = y.shape[-1]
+    reached = total > atol
+    return np.where(reached, y / np.where(reached, total, 1.0), 1.0 / n_actions)
