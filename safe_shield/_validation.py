@@ -12,13 +12,16 @@ PROBABILITY_ATOL = 1e-8
 
 def as_array(name: str, value: object, shape: tuple[int, ...], *, error=InvalidModelError):
     """Return ``value`` as a float64 copy of ``shape``, or raise naming ``name``."""
-    arr = np.array(value, dtype=np.float64, copy=True)
+    try:
+        arr = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:  # ragged lists, strings, None
+        raise error(f"`{name}` must be a numeric array of shape {shape}: {exc}") from None
     if arr.shape != shape:
         raise error(f"`{name}` must have shape {shape}, got {arr.shape}")
     bad = ~np.isfinite(arr)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise error(f"`{name}`{list(idx)} is not finite: {arr[idx]}")
+        raise error(f"`{name}`{list(idx)} is not finite: {float(arr[idx])}")
     return arr
 
 
@@ -27,7 +30,7 @@ def check_nonnegative(name: str, arr: np.ndarray, *, error=InvalidModelError) ->
     bad = arr < 0
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise error(f"`{name}`{list(idx)} is negative: {arr[idx]}")
+        raise error(f"`{name}`{list(idx)} is negative: {float(arr[idx])}")
 
 
 def check_distributions(name: str, arr: np.ndarray, *, error=InvalidModelError) -> None:
@@ -38,7 +41,8 @@ def check_distributions(name: str, arr: np.ndarray, *, error=InvalidModelError) 
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise error(
-            f"`{name}`{list(idx)} sums to {sums[idx]!r}, not 1 (tolerance {PROBABILITY_ATOL})"
+            f"`{name}`{list(idx)} sums to {float(sums[idx])!r}, not 1 "
+            f"(tolerance {PROBABILITY_ATOL})"
         )
 
 
@@ -53,7 +57,23 @@ def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
 
 def check_cost_bound(value: object) -> float:
     """Return the cost bound as a finite float >= 0."""
-    bound = float(value)  # type: ignore[arg-type]
+    try:
+        bound = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InvalidModelError(f"`cost_bound` must be a number, got {value!r}") from None
     if not np.isfinite(bound) or bound < 0:
         raise InvalidModelError(f"`cost_bound` must be finite and >= 0, got {value!r}")
     return bound
+
+
+def as_bool_array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """Return ``value`` as a bool copy of ``shape``; only 0/1/True/False entries are accepted."""
+    arr = np.array(value, copy=True)
+    if arr.shape != shape:
+        raise InvalidModelError(f"`{name}` must have shape {shape}, got {arr.shape}")
+    if arr.dtype != bool:
+        bad = ~np.isin(arr, (0, 1))
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise InvalidModelError(f"`{name}`{list(idx)} = {arr[idx]!r} is not a boolean")
+    return arr.astype(bool)

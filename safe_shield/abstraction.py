@@ -8,8 +8,8 @@ abstract occupancy meets the abstract cost bound is safe on the true ground mode
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +65,9 @@ class AbstractSafetyModel:
                            costs, self.initial, self.horizon, self.cost_bound, self.terminal)
         phi = np.array(self.phi, copy=True)
         if phi.ndim != 1 or phi.size == 0 or not np.issubdtype(phi.dtype, np.integer):
-            raise InvalidModelError(f"`phi` must be a 1-d integer array, got {phi.dtype} {phi.shape}")
+            raise InvalidModelError(
+                f"`phi` must be a 1-d integer array, got {phi.dtype} of shape {phi.shape}"
+            )
         bad = (phi < 0) | (phi >= cmdp.n_states)
         if bad.any():
             s = int(np.flatnonzero(bad)[0])
@@ -167,6 +169,8 @@ class AbstractSafetyModel:
             raise InvalidModelError(
                 f"`phi` must have shape ({cmdp.n_states},) for this CMDP, got {phi.shape}"
             )
+        if not np.issubdtype(phi.dtype, np.integer):
+            raise InvalidModelError(f"`phi` must be a 1-d integer array, got {phi.dtype}")
         n_abs = int(phi.max()) + 1 if phi.size else 0
         if phi.min() < 0:
             raise InvalidModelError(f"`phi` has a negative entry: {int(phi.min())}")

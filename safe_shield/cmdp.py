@@ -8,7 +8,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._validation import (
+    PROBABILITY_ATOL,
     as_array,
+    as_bool_array,
     check_cost_bound,
     check_distributions,
     check_nonnegative,
@@ -73,11 +75,11 @@ class TabularCMDP:
         if self.terminal is None:
             term = np.zeros(n_s, dtype=bool)
         else:
-            term = np.array(self.terminal, dtype=bool, copy=True)
+            term = as_bool_array("terminal", self.terminal, (n_s,))
             if term.shape != (n_s,):
                 raise InvalidModelError(f"`terminal` must have shape ({n_s},), got {term.shape}")
         for s in np.flatnonzero(term):
-            if not np.allclose(p[s, :, s], 1.0):
+            if np.any(np.abs(p[s, :, s] - 1.0) > PROBABILITY_ATOL):
                 raise InvalidModelError(f"terminal state {s} is not absorbing: P[{s}, :, {s}] != 1")
             if np.any(r[s] != 0) or np.any(c[s] != 0):
                 raise InvalidModelError(f"terminal state {s} must have zero reward and cost")

@@ -14,7 +14,8 @@ from .errors import InvalidPolicyError
 __all__ = ["as_time_dependent", "occupancy_to_policy", "uniform_policy"]
 
 
-def as_time_dependent(policy: np.ndarray, horizon: int, n_states: int, n_actions: int) -> np.ndarray:
+def as_time_dependent(policy: np.ndarray, horizon: int, n_states: int,
+                      n_actions: int) -> np.ndarray:
     """Validate ``policy`` and return it as a read-only (H, S, A) float table."""
     arr = np.asarray(policy)
     if arr.shape == (n_states, n_actions):

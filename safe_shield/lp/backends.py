@@ -19,6 +19,20 @@ __all__ = ["BACKENDS", "solve_highs", "solve_pyomo", "to_pyomo"]
 _INF = float("inf")
 
 
+#: Above this many columns the interior-point solver without crossover is used: on LP4 for
+#: cliff walking 4x6, H = 15 (37,440 columns) dual simplex took 0.8-21 s depending on the data,
+#: IPM without crossover 1.2-1.5 s (benchmarks/planning.py); below it simplex is faster and
+#: returns a vertex.
+IPM_COLUMNS = 5000
+
+
+def highs_options(n_columns: int) -> dict[str, object]:
+    """HiGHS options for a program of ``n_columns`` variables (chosen by measurement)."""
+    if n_columns > IPM_COLUMNS:
+        return {"solver": "ipm", "run_crossover": "off"}
+    return {"solver": "simplex"}
+
+
 def solve_highs(lp: LinearProgram) -> tuple[np.ndarray, float]:
     """Solve ``lp`` with highspy; returns (solution vector, objective)."""
     import highspy
@@ -43,9 +57,19 @@ def solve_highs(lp: LinearProgram) -> tuple[np.ndarray, float]:
     model.a_matrix_.num_row_ = matrix.shape[0]
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
+    for option, value in highs_options(n).items():
+        h.setOptionValue(option, value)
     h.passModel(model)
     h.run()
     status = h.modelStatusToString(h.getModelStatus())
+    if status.lower() == "infeasible":
+        # HiGHS' presolve can wrongly declare a feasible LP infeasible when a box is a point
+        # (C7 and C8 parallel, lower == upper) whose row sums to 1 only up to rounding;
+        # confirm with presolve off before reporting infeasibility.
+        h.clearSolver()
+        h.setOptionValue("presolve", "off")
+        h.run()
+        status = h.modelStatusToString(h.getModelStatus())
     check_status(status, lp.name)
     solution = np.asarray(h.getSolution().col_value)
     return solution, sign * float(h.getInfo().objective_function_value)
@@ -107,6 +131,9 @@ def solve_pyomo(lp: LinearProgram) -> tuple[np.ndarray, float]:
     solver = pyo.SolverFactory("appsi_highs")
     results = solver.solve(model, load_solutions=False)
     status = str(results.solver.termination_condition)
+    if status.lower() == "infeasible":  # confirm without presolve, as in solve_highs
+        results = solver.solve(model, load_solutions=False, options={"presolve": "off"})
+        status = str(results.solver.termination_condition)
     check_status(status, lp.name)
     model.solutions.load_from(results)
     vector = np.array([pyo.value(v) for v in model._flat_vars], dtype=np.float64)

@@ -71,7 +71,7 @@ def occupancy_link(lp: LinearProgram, occ: Occupancies) -> None:
 
 def flow_conservation(lp: LinearProgram, occ: Occupancies) -> None:
     """C3: ``Σ_{s°,a°} x_{t-1}(s°,a°,s) = Σ_a y_t(s,a)`` for t >= 1."""
-    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    h, n_s = occ.horizon, occ.n_states
     if h < 2:
         return
     # Row (t-1)*S + s' collects the inflow into s' at t and the outflow of s' at t.
@@ -124,19 +124,28 @@ def transition_box(lp: LinearProgram, name: str, occ: Occupancies, coefficient: 
     """C5 / C7 / C8: ``lower <= x_t(s,a,s') - coefficient[s,a,s'] · y_t(s,a) <= upper``.
 
     C5 is the equality with P (lower = upper = 0); C7 the upper box (P̂ + e^P, upper = 0);
-    C8 the lower box (P̂ − e^P, lower = 0).
+    C8 the lower box (P̂ − e^P, lower = 0). Box rows that C2 and x >= 0 already imply
+    (upper coefficient 1, lower coefficient 0) are left out: they only slow the solver.
     """
     h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
-    n = h * n_s * n_a * n_s
-    rows = np.arange(n)
     coef = np.broadcast_to(np.asarray(coefficient, dtype=np.float64), (h, n_s, n_a, n_s))
-    y_cols = np.broadcast_to(occ.y.columns()[..., None], (h, n_s, n_a, n_s))
+    index = _grid(h, n_s, n_a, n_s)
+    keep = np.ones(index.shape[0], dtype=bool)
+    if lower == upper:
+        pass  # C5: every row binds
+    elif np.isinf(lower):
+        keep = coef.ravel() < 1.0  # x <= 1·y already follows from C2 and x >= 0
+    else:
+        keep = coef.ravel() > 0.0  # x >= 0·y already follows from x >= 0
+    n = int(keep.sum())
+    rows = np.arange(n)
+    y_cols = np.broadcast_to(occ.y.columns()[..., None], (h, n_s, n_a, n_s)).ravel()[keep]
     lp.add_constraints(
         name,
         np.concatenate([rows, rows]),
-        np.concatenate([occ.x.columns().ravel(), y_cols.ravel()]),
-        np.concatenate([np.ones(n), -coef.ravel()]),
-        np.full(n, lower), np.full(n, upper), _grid(h, n_s, n_a, n_s), ("t", "s", "a", "s2"),
+        np.concatenate([occ.x.columns().ravel()[keep], y_cols]),
+        np.concatenate([np.ones(n), -coef.ravel()[keep]]),
+        np.full(n, lower), np.full(n, upper), index[keep], ("t", "s", "a", "s2"),
         "transition occupancy against the transition model",
     )
 

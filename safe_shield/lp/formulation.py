@@ -108,7 +108,7 @@ class LinearProgram:
         index_names: tuple[str, ...],
         description: str = "",
     ) -> ConstraintGroup:
-        """Add a group from COO triplets; row ``i`` of the group has bounds ``lower[i], upper[i]``."""
+        """Add a group from COO triplets; row ``i`` has bounds ``lower[i]``, ``upper[i]``."""
         lower = np.asarray(lower, dtype=np.float64).ravel()
         upper = np.asarray(upper, dtype=np.float64).ravel()
         n_rows = lower.size
@@ -155,7 +155,9 @@ class LinearProgram:
         from . import backends  # local import: keeps Pyomo off the import path of the fast one
 
         if backend not in backends.BACKENDS:
-            raise ValueError(f"unknown LP backend {backend!r}; choose from {sorted(backends.BACKENDS)}")
+            raise ValueError(
+                f"unknown LP backend {backend!r}; choose from {sorted(backends.BACKENDS)}"
+            )
         start = time.perf_counter()
         vector, objective = backends.BACKENDS[backend](self)
         return LPSolution(self.split(vector), objective, backend, time.perf_counter() - start)

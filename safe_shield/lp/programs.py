@@ -93,7 +93,7 @@ def lp3(cmdp: TabularCMDP, model, cost_bound_value: float | None = None) -> Line
 
 def lp4(confidence, model, initial: np.ndarray | None,
         cost_bound_value: float | None = None) -> LinearProgram:
-    """LP4 (AlwaysSafe planner): optimistic ground flow, cost bounded in the known abstract model."""
+    """LP4 (AlwaysSafe planner): optimistic ground flow, cost bounded in the abstract model."""
     bound = model.cost_bound if cost_bound_value is None else cost_bound_value
     lp, occ = _ground_flow("LP4", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
