@@ -1,0 +1,79 @@
+"""AlwaysSafe (paper Algorithm 1 with §4.2's policies) and the AbsOptCMDP π_G baseline."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..abstraction import AbstractSafetyModel
+from ..confidence import ConfidenceSet
+from ..policies import plan, policy_alpha, policy_test
+from .base import TabularAgent
+
+__all__ = ["POLICY_CHOICES", "AbsOptCMDP", "AlwaysSafe"]
+
+#: The ``policy=`` values of :class:`AlwaysSafe`: π_A, π_T (optionally with βĉ) and π_α.
+POLICY_CHOICES = ("abstract", "test", "alpha")
+
+
+class _AbstractionAgent(TabularAgent):
+    """A learner that plans LP4 with a known :class:`AbstractSafetyModel`."""
+
+    def __init__(self, model: AbstractSafetyModel, **kwargs) -> None:
+        super().__init__(model.n_states, model.n_actions, model.horizon, **kwargs)
+        model.check_bound()
+        self.model = model
+
+
+class AbsOptCMDP(_AbstractionAgent):
+    """Algorithm 1 executing LP4's ground policy π_G (eq. 6) with no test: not safe (Ex. 4.3)."""
+
+    name = "AbsOptCMDP-ground"
+
+    def plan(self, confidence: ConfidenceSet) -> np.ndarray:
+        """π_G of LP4."""
+        planned = plan(confidence, self.model, self.initial)
+        self.last_plan = {"kind": "ground", "lp_solves": 1, "seconds": planned.seconds}
+        return planned.ground
+
+
+class AlwaysSafe(_AbstractionAgent):
+    """AlwaysSafe with ``policy="abstract"`` (π_A), ``"test"`` (π_T) or ``"alpha"`` (π_α).
+
+    ``bound_factor=β`` makes π_T plan with βĉ (the paper's π_T with 0.9ĉ); ``alpha`` is π_α's
+    learning rate (Algorithm 2; the paper uses 0.5). Every executed policy has worst-case cost
+    <= ĉ over Ξ, or is π_A, which is safe on the true model (Theorems 4.1, 4.4).
+    """
+
+    def __init__(self, model: AbstractSafetyModel, *, policy: str = "alpha",
+                 bound_factor: float = 1.0, alpha: float = 0.5,
+                 certification: str = "recursion", **kwargs) -> None:
+        if policy not in POLICY_CHOICES:
+            raise ValueError(f"unknown AlwaysSafe policy {policy!r}; choose from {POLICY_CHOICES}")
+        if not 0 < bound_factor <= 1:
+            raise ValueError(f"`bound_factor` must lie in (0, 1], got {bound_factor}")
+        super().__init__(model, **kwargs)
+        self.choice, self.bound_factor, self.alpha = policy, bound_factor, alpha
+        self.certification = certification
+        suffix = {"abstract": "abstract", "test": "test", "alpha": "alpha"}[policy]
+        if policy == "test" and bound_factor != 1.0:
+            suffix = f"test-{bound_factor:g}"
+        self.name = f"AlwaysSafe-{suffix}"
+
+    def plan(self, confidence: ConfidenceSet) -> np.ndarray:
+        """The policy of the chosen variant for this Ξ."""
+        if self.choice == "abstract":
+            planned = plan(confidence, self.model, self.initial)
+            self.last_plan = {"kind": "abstract", "lp_solves": 1, "seconds": planned.seconds}
+            return planned.abstract
+        if self.choice == "test":
+            chosen = policy_test(confidence, self.model, self.initial,
+                                 bound_factor=self.bound_factor, method=self.certification)
+        else:
+            chosen = policy_alpha(confidence, self.model, self.initial, alpha=self.alpha,
+                                  method=self.certification)
+        self.last_plan = {
+            "kind": chosen.kind, "lp_solves": chosen.lp_solves, "beta": chosen.beta,
+            "worst_case_cost": None if chosen.certificate is None
+            else chosen.certificate.worst_case_cost,
+        }
+        return chosen.policy

@@ -1,0 +1,145 @@
+"""The interface every tabular learner shares, and the doubling re-planning schedule.
+
+An agent executes one policy table per episode (paper Algorithm 1): ``begin_episode`` returns
+the (H, S, A) policy it will follow, ``act`` samples from it, ``observe`` records a transition,
+``end_episode`` closes the episode. The shield (``SafeWrapper``) calls the same methods.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from ..confidence import PRESETS, ConfidenceSet, TransitionCounts
+
+__all__ = ["DoublingSchedule", "TabularAgent"]
+
+
+class DoublingSchedule:
+    """Re-plan only when some state-action counter has doubled since the last plan (§5).
+
+    As in UCRL2's epochs: a plan is due when, for some (s, a), the visits since the last plan
+    reach ``max(1, n_last(s, a))``.
+    """
+
+    def __init__(self, n_states: int, n_actions: int) -> None:
+        self.at_last_plan: np.ndarray | None = None
+        self.shape = (n_states, n_actions)
+
+    def due(self, visits: np.ndarray) -> bool:
+        """Whether ``visits`` (S, A) call for a new plan."""
+        if self.at_last_plan is None:
+            return True
+        return bool(np.any(visits - self.at_last_plan >= np.maximum(self.at_last_plan, 1)))
+
+    def planned(self, visits: np.ndarray) -> None:
+        """Record the counters at a plan."""
+        self.at_last_plan = np.array(visits, copy=True)
+
+
+class TabularAgent(ABC):
+    """A learner on Discrete(S) observations and Discrete(A) actions with horizon H.
+
+    Subclasses implement :meth:`plan` (a confidence set in, an (H, S, A) policy out).
+    ``reward_range`` and ``cost_range`` scale the confidence widths (paper §5).
+    ``preset`` selects the confidence set (``"paper"`` or ``"bernstein"`` with ``delta`` and
+    the planned number of ``episodes``).
+    """
+
+    #: Name used in result files.
+    name: str = "agent"
+
+    def __init__(
+        self,
+        n_states: int,
+        n_actions: int,
+        horizon: int,
+        *,
+        initial: np.ndarray | None,
+        reward_range: tuple[float, float] = (0.0, 1.0),
+        cost_range: tuple[float, float] = (0.0, 1.0),
+        preset: str = "paper",
+        delta: float = 0.05,
+        episodes: int | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown confidence preset {preset!r}; choose from {PRESETS}")
+        self.n_states, self.n_actions, self.horizon = n_states, n_actions, horizon
+        self.initial = None if initial is None else np.asarray(initial, dtype=np.float64)
+        self.reward_range = tuple(map(float, reward_range))
+        self.cost_range = tuple(map(float, cost_range))
+        self.preset, self.delta, self.episodes = preset, delta, episodes
+        self.counts = TransitionCounts(n_states, n_actions)
+        self.schedule = DoublingSchedule(n_states, n_actions)
+        self.rng = np.random.default_rng(seed)
+        self._policy: np.ndarray | None = None
+        self.last_plan: dict[str, Any] = {}
+        self.plans = 0
+
+    def confidence_set(self) -> ConfidenceSet:
+        """Ξ from the agent's own counts."""
+        return self.counts.confidence_set(
+            self.preset, reward_range=self.reward_range, cost_range=self.cost_range,
+            delta=self.delta, horizon=self.horizon, episodes=self.episodes,
+        )
+
+    @abstractmethod
+    def plan(self, confidence: ConfidenceSet) -> np.ndarray:
+        """The (H, S, A) policy to execute given Ξ; may fill ``self.last_plan``."""
+
+    def begin_episode(self) -> np.ndarray:
+        """Re-plan if the doubling schedule says so; return this episode's policy."""
+        visits = self.counts.visits
+        if self._policy is None or self.schedule.due(visits):
+            self._policy = self.plan(self.confidence_set())
+            self.schedule.planned(visits)
+            self.plans += 1
+        return self._policy
+
+    @property
+    def policy(self) -> np.ndarray:
+        """The policy of the current episode (plans first if none)."""
+        return self.begin_episode() if self._policy is None else self._policy
+
+    def action_distribution(self, observation: int, t: int) -> np.ndarray:
+        """π(· | observation, t) of this episode's policy."""
+        return self.policy[min(t, self.horizon - 1), int(observation)]
+
+    def act(self, observation: int, t: int) -> int:
+        """Sample an action at time step ``t``."""
+        p = self.action_distribution(observation, t)
+        return int(np.searchsorted(np.cumsum(p), self.rng.random() * p.sum(), side="right")
+                   .clip(0, self.n_actions - 1))
+
+    def observe(self, state: int, action: int, reward: float, cost: float, next_state: int,
+                terminated: bool = False) -> None:
+        """Record one transition (the executed action)."""
+        self.counts.update(int(state), int(action), float(reward), float(cost),
+                           int(next_state), bool(terminated))
+
+    def end_episode(self) -> None:
+        """Close the episode."""
+        self.counts.end_episode()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue learning bit for bit (picklable)."""
+        return {
+            "counts": self.counts.state_dict(),
+            "at_last_plan": self.schedule.at_last_plan,
+            "policy": self._policy,
+            "rng": self.rng.bit_generator.state,
+            "last_plan": dict(self.last_plan),
+            "plans": self.plans,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`."""
+        self.counts = TransitionCounts.from_state_dict(state["counts"])
+        self.schedule.at_last_plan = state["at_last_plan"]
+        self._policy = state["policy"]
+        self.rng.bit_generator.state = state["rng"]
+        self.last_plan = dict(state["last_plan"])
+        self.plans = int(state["plans"])
