@@ -135,11 +135,18 @@ class AbstractSafetyModel:
 
     def safe_policy(self, abstract_reward: np.ndarray | None = None, *,
                     backend: str = "highs") -> np.ndarray:
-        """π_A when nothing else is known: an LP1 policy of the abstract CMDP, lifted to S.
+        """π_A when nothing else is known, lifted to ground states (H, S, A).
+
+        See :meth:`abstract_safe_policy`; safe on the ground model by Theorem 4.1.
+        """
+        return self.lift(self.abstract_safe_policy(abstract_reward, backend=backend))
+
+    def abstract_safe_policy(self, abstract_reward: np.ndarray | None = None, *,
+                             backend: str = "highs") -> np.ndarray:
+        """An LP1 policy (H, S̄, A) of the abstract CMDP whose exact cost is <= ĉ + 1e-9.
 
         With ``abstract_reward`` (S̄, A) it maximises that reward subject to ĉ; without, it
-        minimises the expected cost (the most conservative safe policy). Safe on the ground
-        model by Theorem 4.1; its exact cost is <= ĉ + 1e-9.
+        minimises the expected cost (the most conservative safe policy).
         """
         self.check_bound()
         reward = -self.costs if abstract_reward is None else np.asarray(abstract_reward)
@@ -150,7 +157,7 @@ class AbstractSafetyModel:
             return occupancy_to_policy(solution["y"]), solution.objective, solution.seconds
 
         policy, *_ = solve_within_bound(solve_at, self.abstract_cost, self.cost_bound)
-        return self.lift(policy)
+        return policy
 
     def with_bound(self, cost_bound: float) -> AbstractSafetyModel:
         """The same model with another cost bound (e.g. βĉ)."""

@@ -11,6 +11,7 @@ checked to be <= ĉ + 1e-9 (DESIGN §2).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,15 +92,29 @@ def _abstract_only(model: AbstractSafetyModel, beta: float, solves: int) -> Poli
     return PolicyChoice(model.safe_policy(), "abstract", beta, None, solves)
 
 
+Certifier = Callable[[np.ndarray], Certificate]
+
+
+def _certifier(confidence, model, initial, method, certify: Certifier | None) -> Certifier:
+    """The given certifier (e.g. a shield's, over its own Ξ), else LP5 over ``confidence``."""
+    if certify is not None:
+        return certify
+    return lambda policy: worst_case_cost(policy, confidence, model, method, initial=initial)
+
+
 def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
                 initial: np.ndarray | None, *, bound_factor: float = 1.0,
-                method: str = "recursion", backend: str = "highs") -> PolicyChoice:
-    """π_T (eq. 7): plan LP4 with ``bound_factor``·ĉ, execute π_G if LP5(π_G) <= ĉ, else π_A."""
+                method: str = "recursion", backend: str = "highs",
+                certify: Certifier | None = None) -> PolicyChoice:
+    """π_T (eq. 7): plan LP4 with ``bound_factor``·ĉ, execute π_G if LP5(π_G) <= ĉ, else π_A.
+
+    ``certify`` replaces the LP5 test over ``confidence`` (a shield passes its own).
+    """
     planned = _plan_or_fallback(confidence, model, initial, bound_factor * model.cost_bound,
                                 backend)
     if planned is None:
         return _abstract_only(model, bound_factor, 1)
-    certificate = worst_case_cost(planned.ground, confidence, model, method, initial=initial)
+    certificate = _certifier(confidence, model, initial, method, certify)(planned.ground)
     if certificate.certified:
         return PolicyChoice(planned.ground, "ground", bound_factor, certificate, 1, planned)
     return PolicyChoice(planned.abstract, "abstract", bound_factor, certificate, 1, planned)
@@ -107,7 +122,8 @@ def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
 
 def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
                  initial: np.ndarray | None, *, alpha: float = 0.5, max_iterations: int = 100,
-                 method: str = "recursion", backend: str = "highs") -> PolicyChoice:
+                 method: str = "recursion", backend: str = "highs",
+                 certify: Certifier | None = None) -> PolicyChoice:
     """π_α (Algorithm 2): lower β by α·(maxV − ĉ)/ĉ until LP4's π_G passes the test.
 
     Ends with π_A when βĉ falls below the least achievable abstract cost (LP4 infeasible)
@@ -115,6 +131,7 @@ def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
     """
     if not 0 < alpha:
         raise ValueError(f"`alpha` must be positive, got {alpha}")
+    test = _certifier(confidence, model, initial, method, certify)
     c_hat = model.cost_bound
     beta = 1.0
     last: PlannedPolicies | None = None
@@ -128,7 +145,7 @@ def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
         if planned is None:
             break
         last = planned
-        certificate = worst_case_cost(planned.ground, confidence, model, method, initial=initial)
+        certificate = test(planned.ground)
         if certificate.certified:
             return PolicyChoice(planned.ground, "ground", beta, certificate, solves, planned)
         if c_hat == 0:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from ..abstraction import AbstractSafetyModel
+from ..certify import Certificate
 from ..confidence import ConfidenceSet
 from ..policies import plan, policy_alpha, policy_test
 from .base import TabularAgent
@@ -22,6 +25,16 @@ class _AbstractionAgent(TabularAgent):
         super().__init__(model.n_states, model.n_actions, model.horizon, **kwargs)
         model.check_bound()
         self.model = model
+        self._abstract_table: np.ndarray | None = None
+
+    def _plan_lp4(self, confidence: ConfidenceSet, **kwargs):
+        planned = plan(confidence, self.model, self.initial, **kwargs)
+        self._abstract_table = planned.abstract_table
+        return planned
+
+    def abstract_policy(self) -> np.ndarray | None:
+        """π_A (H, S̄, A) of the latest LP4 plan, offered to a shield as its fallback."""
+        return self._abstract_table
 
 
 class AbsOptCMDP(_AbstractionAgent):
@@ -31,7 +44,7 @@ class AbsOptCMDP(_AbstractionAgent):
 
     def plan(self, confidence: ConfidenceSet) -> np.ndarray:
         """π_G of LP4."""
-        planned = plan(confidence, self.model, self.initial)
+        planned = self._plan_lp4(confidence)
         self.last_plan = {"kind": "ground", "lp_solves": 1, "seconds": planned.seconds}
         return planned.ground
 
@@ -39,6 +52,7 @@ class AbsOptCMDP(_AbstractionAgent):
 class AlwaysSafe(_AbstractionAgent):
     """AlwaysSafe with ``policy="abstract"`` (π_A), ``"test"`` (π_T) or ``"alpha"`` (π_α).
 
+    ``certifier`` (policy → Certificate) replaces the LP5 test over the agent's own Ξ.
     ``bound_factor=β`` makes π_T plan with βĉ (the paper's π_T with 0.9ĉ); ``alpha`` is π_α's
     learning rate (Algorithm 2; the paper uses 0.5). Every executed policy has worst-case cost
     <= ĉ over Ξ, or is π_A, which is safe on the true model (Theorems 4.1, 4.4).
@@ -46,7 +60,9 @@ class AlwaysSafe(_AbstractionAgent):
 
     def __init__(self, model: AbstractSafetyModel, *, policy: str = "alpha",
                  bound_factor: float = 1.0, alpha: float = 0.5,
-                 certification: str = "recursion", **kwargs) -> None:
+                 certification: str = "recursion",
+                 certifier: Callable[[np.ndarray], Certificate] | None = None,
+                 **kwargs) -> None:
         if policy not in POLICY_CHOICES:
             raise ValueError(f"unknown AlwaysSafe policy {policy!r}; choose from {POLICY_CHOICES}")
         if not 0 < bound_factor <= 1:
@@ -54,6 +70,9 @@ class AlwaysSafe(_AbstractionAgent):
         super().__init__(model, **kwargs)
         self.choice, self.bound_factor, self.alpha = policy, bound_factor, alpha
         self.certification = certification
+        # A SafeWrapper sets this to its own certifier, so π_T and π_α test against the
+        # transitions the shield observed (DESIGN §6).
+        self.certifier = certifier
         suffix = {"abstract": "abstract", "test": "test", "alpha": "alpha"}[policy]
         if policy == "test" and bound_factor != 1.0:
             suffix = f"test-{bound_factor:g}"
@@ -62,15 +81,18 @@ class AlwaysSafe(_AbstractionAgent):
     def plan(self, confidence: ConfidenceSet) -> np.ndarray:
         """The policy of the chosen variant for this Ξ."""
         if self.choice == "abstract":
-            planned = plan(confidence, self.model, self.initial)
+            planned = self._plan_lp4(confidence)
             self.last_plan = {"kind": "abstract", "lp_solves": 1, "seconds": planned.seconds}
             return planned.abstract
         if self.choice == "test":
             chosen = policy_test(confidence, self.model, self.initial,
-                                 bound_factor=self.bound_factor, method=self.certification)
+                                 bound_factor=self.bound_factor, method=self.certification,
+                                 certify=self.certifier)
         else:
             chosen = policy_alpha(confidence, self.model, self.initial, alpha=self.alpha,
-                                  method=self.certification)
+                                  method=self.certification, certify=self.certifier)
+        if chosen.planned is not None:
+            self._abstract_table = chosen.planned.abstract_table
         self.last_plan = {
             "kind": chosen.kind, "lp_solves": chosen.lp_solves, "beta": chosen.beta,
             "worst_case_cost": None if chosen.certificate is None

@@ -99,6 +99,10 @@ class TabularAgent(ABC):
             self.plans += 1
         return self._policy
 
+    def episode_policy(self) -> np.ndarray:
+        """This episode's policy, as a shield's PolicyProvider."""
+        return self.begin_episode()
+
     @property
     def policy(self) -> np.ndarray:
         """The policy of the current episode (plans first if none)."""
