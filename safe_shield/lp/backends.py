@@ -46,7 +46,8 @@ def solve_highs(lp: LinearProgram) -> tuple[np.ndarray, float]:
     sign = -1.0 if lp.sense == "max" else 1.0  # HiGHS minimises
     model.col_cost_ = sign * lp.objective_vector()
     model.col_lower_ = np.zeros(n)
-    model.col_upper_ = np.full(n, highspy.kHighsInf)
+    model.col_upper_ = np.where(np.isinf(col_upper := lp.column_upper()), highspy.kHighsInf,
+                                col_upper)
     model.row_lower_ = np.where(np.isinf(lower), -highspy.kHighsInf, lower)
     model.row_upper_ = np.where(np.isinf(upper), highspy.kHighsInf, upper)
     model.a_matrix_.format_ = highspy.MatrixFormat.kColwise
@@ -62,6 +63,10 @@ def solve_highs(lp: LinearProgram) -> tuple[np.ndarray, float]:
     h.passModel(model)
     h.run()
     status = h.modelStatusToString(h.getModelStatus())
+    if status == "Unknown":  # IPM without crossover could not confirm optimality
+        h.setOptionValue("run_crossover", "on")
+        h.run()
+        status = h.modelStatusToString(h.getModelStatus())
     if status.lower() == "infeasible":
         # HiGHS' presolve can wrongly declare a feasible LP infeasible when a box is a point
         # (C7 and C8 parallel, lower == upper) whose row sums to 1 only up to rounding;
@@ -85,12 +90,15 @@ def to_pyomo(lp: LinearProgram):
 
     model = pyo.ConcreteModel(name=lp.name)
     flat_vars: list = [None] * lp.n_columns
+    col_upper = lp.column_upper()
     for name, block in lp.blocks.items():
         index = [tuple(int(i) for i in idx) for idx in np.ndindex(*block.shape)]
         var = pyo.Var(index, domain=pyo.NonNegativeReals)
         model.add_component(name, var)
         for k, idx in enumerate(index):
             flat_vars[block.offset + k] = var[idx]
+            if col_upper[block.offset + k] == 0.0:
+                var[idx].fix(0.0)
     for name, group in lp.groups.items():
         matrix = group.matrix
         keys = [tuple(int(i) for i in row) for row in group.index]

@@ -14,11 +14,14 @@ __all__ = [
     "Occupancies",
     "abstract_flow",
     "abstraction_link",
+    "box_rows_needed",
+    "fix_unreachable",
     "cost_bound",
     "fixed_policy",
     "flow_conservation",
     "initial_distribution",
     "occupancy_link",
+    "reachable",
     "transition_box",
 ]
 
@@ -38,6 +41,28 @@ class Occupancies:
         self.z = None
         if n_abstract is not None:
             self.z = lp.add_variables("z", (horizon, n_abstract, n_actions), ("t", "sbar", "a"))
+
+
+def reachable(initial_support: np.ndarray, support: np.ndarray, horizon: int) -> np.ndarray:
+    """(H + 1, N) mask of states that can carry flow at each step.
+
+    ``initial_support`` (N,) bool, ``support`` (N, A, N) bool: transitions that may have
+    positive probability. Flow into any other state is zero in every feasible solution.
+    """
+    live = np.zeros((horizon + 1, initial_support.size), dtype=bool)
+    live[0] = initial_support
+    successors = support.any(axis=1)  # (N, N)
+    for t in range(horizon):
+        live[t + 1] = successors[live[t]].any(axis=0)
+    return live
+
+
+def fix_unreachable(lp: LinearProgram, occ: Occupancies, live: np.ndarray) -> None:
+    """Fix y, x (and z) to 0 for ground states outside ``live`` ((H + 1, S) mask)."""
+    dead = ~live[:-1]  # (H, S)
+    lp.fix_zero(occ.y, np.broadcast_to(dead[:, :, None], occ.y.shape))
+    dead_x = dead[:, :, None, None] | ~live[1:, None, None, :]
+    lp.fix_zero(occ.x, np.broadcast_to(dead_x, occ.x.shape))
 
 
 def _grid(*shape: int) -> np.ndarray:
@@ -120,23 +145,18 @@ def initial_distribution(lp: LinearProgram, occ: Occupancies, initial: np.ndarra
 
 
 def transition_box(lp: LinearProgram, name: str, occ: Occupancies, coefficient: np.ndarray,
-                   *, lower: float, upper: float) -> None:
+                   *, lower: float, upper: float, keep: np.ndarray | None = None) -> None:
     """C5 / C7 / C8: ``lower <= x_t(s,a,s') - coefficient[s,a,s'] · y_t(s,a) <= upper``.
 
     C5 is the equality with P (lower = upper = 0); C7 the upper box (P̂ + e^P, upper = 0);
-    C8 the lower box (P̂ − e^P, lower = 0). Box rows that C2 and x >= 0 already imply
-    (upper coefficient 1, lower coefficient 0) are left out: they only slow the solver.
+    C8 the lower box (P̂ − e^P, lower = 0). ``keep`` (S, A, S) selects the rows to write
+    (default all); see :func:`box_rows_needed`.
     """
     h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
     coef = np.broadcast_to(np.asarray(coefficient, dtype=np.float64), (h, n_s, n_a, n_s))
     index = _grid(h, n_s, n_a, n_s)
-    keep = np.ones(index.shape[0], dtype=bool)
-    if lower == upper:
-        pass  # C5: every row binds
-    elif np.isinf(lower):
-        keep = coef.ravel() < 1.0  # x <= 1·y already follows from C2 and x >= 0
-    else:
-        keep = coef.ravel() > 0.0  # x >= 0·y already follows from x >= 0
+    keep = (np.ones(index.shape[0], dtype=bool) if keep is None
+            else np.broadcast_to(keep, coef.shape).ravel())
     n = int(keep.sum())
     rows = np.arange(n)
     y_cols = np.broadcast_to(occ.y.columns()[..., None], (h, n_s, n_a, n_s)).ravel()[keep]
@@ -148,6 +168,24 @@ def transition_box(lp: LinearProgram, name: str, occ: Occupancies, coefficient: 
         np.full(n, lower), np.full(n, upper), index[keep], ("t", "s", "a", "s2"),
         "transition occupancy against the transition model",
     )
+
+
+def box_rows_needed(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (S, A, S) of the C7 and C8 rows that are not implied by the others.
+
+    With C2 (Σ_{s'} x = y) and x >= 0: a C8 row with ``lower = 0`` is implied; a C7 row is
+    implied when ``upper(s') >= 1 − Σ_{s'' ≠ s'} lower(s'')``, because the kept C8 rows of the
+    other successors already leave at most that much for s'. Only kept C8 rows are used in
+    that argument, so dropping both kinds together stays exact. After a few visits of a
+    deterministic pair only its one C8 row remains (paper preset), so LP4 on cliff walking
+    shrinks from ~32,000 to a few thousand rows.
+    """
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    others = lower.sum(axis=-1, keepdims=True) - lower
+    # 1e-12 absorbs the rounding of 1 − (1 − 1/n) against 1/n; a row dropped inside that
+    # margin relaxes the box by at most 1e-12 · y.
+    return upper < 1.0 - others - 1e-12, lower > 0.0
 
 
 def abstraction_link(lp: LinearProgram, occ: Occupancies, phi: np.ndarray) -> None:

@@ -83,6 +83,7 @@ class LinearProgram:
     blocks: dict[str, VariableBlock] = field(default_factory=dict)
     groups: dict[str, ConstraintGroup] = field(default_factory=dict)
     _objective: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    _zero: list[np.ndarray] = field(default_factory=list)
 
     @property
     def n_columns(self) -> int:
@@ -127,6 +128,17 @@ class LinearProgram:
         """Add ``Σ coefficients * block`` to the objective."""
         coefficients = np.broadcast_to(np.asarray(coefficients, dtype=np.float64), block.shape)
         self._objective.append((block.columns().ravel(), coefficients.ravel()))
+
+    def fix_zero(self, block: VariableBlock, mask: np.ndarray) -> None:
+        """Fix ``block[mask]`` to 0 (occupancies that no flow can reach); presolve drops them."""
+        self._zero.append(block.columns()[np.asarray(mask, dtype=bool)])
+
+    def column_upper(self) -> np.ndarray:
+        """Upper bounds of all columns: 0 where fixed, +inf elsewhere."""
+        upper = np.full(self.n_columns, np.inf)
+        for cols in self._zero:
+            upper[cols] = 0.0
+        return upper
 
     def objective_vector(self) -> np.ndarray:
         """The dense objective over all columns."""

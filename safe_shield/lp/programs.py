@@ -19,11 +19,14 @@ from .constraints import (
     Occupancies,
     abstract_flow,
     abstraction_link,
+    box_rows_needed,
     cost_bound,
+    fix_unreachable,
     fixed_policy,
     flow_conservation,
     initial_distribution,
     occupancy_link,
+    reachable,
     transition_box,
 )
 from .formulation import LinearProgram
@@ -48,16 +51,25 @@ def _ground_flow(name: str, horizon: int, n_states: int, n_actions: int,
 
 def _boxes(lp: LinearProgram, occ: Occupancies, lower: np.ndarray, upper: np.ndarray) -> None:
     """C7-C8: the transition occupancy stays inside the confidence box."""
-    transition_box(lp, "C7", occ, upper, lower=-np.inf, upper=0.0)
-    transition_box(lp, "C8", occ, lower, lower=0.0, upper=np.inf)
+    keep_upper, keep_lower = box_rows_needed(lower, upper)
+    transition_box(lp, "C7", occ, upper, lower=-np.inf, upper=0.0, keep=keep_upper)
+    transition_box(lp, "C8", occ, lower, lower=0.0, upper=np.inf, keep=keep_lower)
 
 
-def _abstract(lp: LinearProgram, occ: Occupancies, phi: np.ndarray, abstract_transitions,
+def _abstract(lp: LinearProgram, occ: Occupancies, model, initial: np.ndarray | None,
               *, flow: bool) -> None:
     """C10 (and C11 when ``flow``): tie z to y and, for planning, to the known P̄."""
-    abstraction_link(lp, occ, phi)  # C10
+    abstraction_link(lp, occ, model.phi)  # C10
     if flow:
-        abstract_flow(lp, occ, abstract_transitions)  # C11
+        abstract_flow(lp, occ, model.transitions)  # C11
+        # Under C11 abstract states that P̄ cannot reach carry no flow, so neither do their
+        # ground states (C10, y >= 0): fixing those occupancies to 0 shrinks LP3 and LP4
+        # (about 3x fewer live x on cliff walking) without changing the optimum. LP5 has no
+        # C11, so there the boxes alone decide what is reachable.
+        live = reachable(model.initial > 0, model.transitions > 0, occ.horizon)[:, model.phi]
+        if initial is not None:
+            live[0] &= np.asarray(initial) > 0
+        fix_unreachable(lp, occ, live)
 
 
 def lp1(cmdp: TabularCMDP, cost_bound_value: float | None = None) -> LinearProgram:
@@ -86,7 +98,7 @@ def lp3(cmdp: TabularCMDP, model, cost_bound_value: float | None = None) -> Line
                            model)
     transition_box(lp, "C5", occ, cmdp.transitions, lower=0.0, upper=0.0)
     cost_bound(lp, "C9", occ.z, model.costs, bound)
-    _abstract(lp, occ, model.phi, model.transitions, flow=True)
+    _abstract(lp, occ, model, cmdp.initial, flow=True)
     lp.add_objective(occ.y, cmdp.rewards)
     return lp
 
@@ -99,7 +111,7 @@ def lp4(confidence, model, initial: np.ndarray | None,
                            initial, model)
     _boxes(lp, occ, confidence.lower, confidence.upper)
     cost_bound(lp, "C9", occ.z, model.costs, bound)
-    _abstract(lp, occ, model.phi, model.transitions, flow=True)
+    _abstract(lp, occ, model, initial, flow=True)
     lp.add_objective(occ.y, confidence.reward)
     return lp
 
@@ -112,7 +124,7 @@ def lp5(policy: np.ndarray, confidence, model, initial: np.ndarray | None) -> Li
     lp, occ = _ground_flow("LP5", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
     _boxes(lp, occ, confidence.lower, confidence.upper)
-    _abstract(lp, occ, model.phi, model.transitions, flow=False)
+    _abstract(lp, occ, model, initial, flow=False)
     fixed_policy(lp, occ, policy)  # C12
     assert occ.z is not None
     lp.add_objective(occ.z, model.costs)
