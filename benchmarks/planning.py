@@ -78,9 +78,9 @@ def main() -> None:
             confidence = random_counts(cmdp, n, seed=0).confidence_set(
                 reward_range=(lo, hi), cost_range=(0.0, float(cmdp.costs.max())))
             for name, build in (
-                ("LP4", lambda c=confidence: lp4(c, model, cmdp.initial)),
-                ("LP2", lambda c=confidence: lp2(c, cmdp.initial, cmdp.horizon,
-                                                 cmdp.cost_bound)),
+                ("LP4", lambda c=confidence, m=model, g=cmdp: lp4(c, m, g.initial)),
+                ("LP2", lambda c=confidence, g=cmdp: lp2(c, g.initial, g.horizon,
+                                                         g.cost_bound)),
             ):
                 b, s, cols, rows = timed(build, args.repeats)
                 paper = PAPER_CODE_SECONDS.get(env_id) if name == "LP4" else None
