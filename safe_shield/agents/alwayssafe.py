@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -84,6 +85,7 @@ class AlwaysSafe(_AbstractionAgent):
             planned = self._plan_lp4(confidence)
             self.last_plan = {"kind": "abstract", "lp_solves": 1, "seconds": planned.seconds}
             return planned.abstract
+        start = time.perf_counter()
         if self.choice == "test":
             chosen = policy_test(confidence, self.model, self.initial,
                                  bound_factor=self.bound_factor, method=self.certification,
@@ -95,6 +97,7 @@ class AlwaysSafe(_AbstractionAgent):
             self._abstract_table = chosen.planned.abstract_table
         self.last_plan = {
             "kind": chosen.kind, "lp_solves": chosen.lp_solves, "beta": chosen.beta,
+            "seconds": time.perf_counter() - start,
             "worst_case_cost": None if chosen.certificate is None
             else chosen.certificate.worst_case_cost,
         }

@@ -8,13 +8,16 @@ paper and solves it with Pyomo's HiGHS interface; it is the readable form and th
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from collections.abc import Callable
 
 import numpy as np
 
 from .formulation import LinearProgram, check_status
 
-__all__ = ["BACKENDS", "solve_highs", "solve_pyomo", "to_pyomo"]
+__all__ = ["BACKENDS", "silence_highs_banner", "solve_highs", "solve_pyomo", "to_pyomo"]
 
 _INF = float("inf")
 
@@ -33,10 +36,47 @@ def highs_options(n_columns: int) -> dict[str, object]:
     return {"solver": "simplex"}
 
 
+_banner_silenced = False
+
+
+def silence_highs_banner() -> None:
+    """Swallow the copyright banner HiGHS prints on C stdout at its first ``Highs()``.
+
+    Once per process, so that worker output does not interleave with the progress bar and
+    the summary tables. A no-op without highspy or where stdout has no file descriptor.
+    """
+    global _banner_silenced
+    if _banner_silenced:
+        return
+    _banner_silenced = True
+    try:
+        import ctypes
+
+        import highspy
+    except ImportError:
+        return
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError, AttributeError):
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        highspy.Highs()
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None).fflush(None)  # C stdio may still hold the banner in its buffer
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 def solve_highs(lp: LinearProgram) -> tuple[np.ndarray, float]:
     """Solve ``lp`` with highspy; returns (solution vector, objective)."""
     import highspy
 
+    silence_highs_banner()
     matrix, lower, upper = lp.stacked()
     csc = matrix.tocsc()
     model = highspy.HighsLp()

@@ -1,0 +1,78 @@
+"""The ``safe-shield`` command line: help, argument checking, and ``reproduce`` end to end."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from safe_shield.agents import AGENT_NAMES
+from safe_shield.cli import build_parser, main
+from safe_shield.experiments import COLUMNS, read_csv
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["reproduce", "--help"]])
+def test_help_exits_zero(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "reproduce" in out
+    if argv[0] == "reproduce":
+        for option in ("--seeds", "--episodes", "--workers", "--out", "--preset", "--backend",
+                       "--address", "--no-progress"):
+            assert option in out
+
+
+def test_console_script_help() -> None:
+    exe = shutil.which("safe-shield")
+    command = [exe] if exe else [sys.executable, "-m", "safe_shield.cli"]
+    done = subprocess.run([*command, "reproduce", "--help"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "simple" in done.stdout and "factored" in done.stdout and "cliff" in done.stdout
+
+
+@pytest.mark.parametrize("argv", [[], ["reproduce"], ["reproduce", "nope"],
+                                  ["reproduce", "simple", "--seeds", "0"],
+                                  ["reproduce", "simple", "--preset", "hoeffding"]])
+def test_bad_arguments_exit_two(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert "usage:" in capsys.readouterr().err
+
+
+def test_defaults() -> None:
+    args = build_parser().parse_args(["reproduce", "all"])
+    assert (args.seeds, args.episodes, args.out, args.preset, args.backend, args.address,
+            args.progress) == (3, None, Path("results"), "paper", "local", None, True)
+    assert args.workers >= 1
+
+
+def test_address_needs_ray(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reproduce", "simple", "--address", "auto", "--out", str(tmp_path)]) == 2
+    assert "--backend ray" in capsys.readouterr().err
+
+
+def test_reproduce_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["reproduce", "simple", "--seeds", "2", "--episodes", "10", "--workers", "1",
+            "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("agent"))
+    assert [line.split()[0] for line in lines[header + 2: header + 2 + len(AGENT_NAMES)]] == \
+        list(AGENT_NAMES)
+    assert "Simple CMDP" in out and str(tmp_path / "simple") in out
+    rows = read_csv(tmp_path / "simple" / "episodes.csv")
+    assert len(rows) == len(AGENT_NAMES) * 2 * 10 and tuple(rows[0]) == COLUMNS
+    for name in ("summary.csv", "figure.png"):
+        assert (tmp_path / "simple" / name).is_file()
+    first = (tmp_path / "simple" / "episodes.csv").read_bytes()
+    # Running it again reuses the finished runs and rewrites the same file.
+    assert main(argv) == 0
+    assert (tmp_path / "simple" / "episodes.csv").read_bytes() == first
