@@ -4,6 +4,8 @@ One function adds each subcommand to the parser (``_add_<name>``) and one runs i
 (``_cmd_<name>``, stored as the parser's ``func``); :func:`build_parser` lists the subcommands.
 
 - ``safe-shield reproduce {simple,factored,cliff,all}``: the paper's experiments (§5).
+- ``safe-shield compare --env ID --agents ppo,dqn,alwayssafe --shield on,off``: agents with
+  and without the shield (Stable-Baselines3 needs the ``sb3`` extra).
 """
 
 from __future__ import annotations
@@ -86,8 +88,13 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-# A later `compare` subcommand adds `_add_compare` / `_cmd_compare` and one line below.
-_SUBCOMMANDS = (_add_reproduce,)
+def _add_compare(subparsers: argparse._SubParsersAction) -> None:
+    from .experiments.compare import add_compare_parser
+
+    add_compare_parser(subparsers)
+
+
+_SUBCOMMANDS = (_add_reproduce, _add_compare)
 
 
 def build_parser() -> argparse.ArgumentParser:

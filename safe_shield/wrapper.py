@@ -32,6 +32,22 @@ __all__ = ["PolicyProvider", "SafeWrapper", "ShieldStatistics"]
 #: Episode modes reported in ``info["shield"]["mode"]``.
 MODES = ("certified", "fallback", "mixed")
 
+#: Spawn key that separates the wrapper's random stream from an env's seeded with the same
+#: number (gymnasium seeds ``np_random`` as ``default_rng(seed)`` does).
+_RNG_SPAWN_KEY = (0x5AFE,)
+
+
+def _wrapper_rng(seed: int | None) -> np.random.Generator:
+    """The wrapper's own generator, independent of an env or agent seeded with ``seed``.
+
+    With the same stream as the env, the coupling's uniforms would be the env's transition
+    uniforms one step later, so the executed action would depend on the noise that chose the
+    current state and would not be distributed as the executed policy given that state.
+    """
+    if seed is None:
+        return np.random.default_rng()
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=_RNG_SPAWN_KEY))
+
 
 @runtime_checkable
 class PolicyProvider(Protocol):
@@ -39,7 +55,8 @@ class PolicyProvider(Protocol):
 
     ``episode_policy()`` returns the (H, S, A) or (S, A) policy the learner will follow this
     episode (None if it cannot say). ``action_distribution(state, t)`` is the distribution its
-    next proposal is drawn from (None if unknown). Providers may also define
+    next proposal is drawn from (None if unknown: the shield then draws the executed action
+    from the executed policy afresh, exact but overriding more often). Providers may also define
     ``observe(s, a, r, c, s_next, terminated)`` and ``end_episode()``; the wrapper calls them
     with the *executed* transition, and sets a ``certifier`` attribute if the provider has one.
     A provider with ``abstract_policy()`` (an abstract (H, S̄, A) table, e.g. LP4's π_A) offers
@@ -73,7 +90,8 @@ class SafeWrapper(gym.Wrapper):
         env: the environment; its TimeLimit (or ``horizon``) must equal ``model.horizon``.
         model: the known :class:`AbstractSafetyModel` (cost-model-irrelevant, Def. 3.1).
         provider: the learner (:class:`PolicyProvider`), or None to always run π_A.
-        horizon: the episode length H when the env has no TimeLimit.
+        horizon: the episode length H when the env has no TimeLimit; the wrapper then
+            truncates episodes after H steps itself.
         initial: the ground start distribution if known; by default the start is treated as
             adversarial among the ground states of each abstract state (weights μ̄).
         preset, delta, planned_episodes: the confidence set Ξ (``"bernstein"`` holds with
@@ -83,7 +101,9 @@ class SafeWrapper(gym.Wrapper):
             model's least-cost policy (:meth:`AbstractSafetyModel.abstract_safe_policy`).
         mixing: opt-in episode-level mixing (see below).
         method: certification method (``"recursion"``, ``"lp"``, ``"highs"``).
-        seed: seeds the wrapper's own randomness (coupling, mixing lottery).
+        seed: seeds the wrapper's own randomness (coupling, mixing lottery); the stream is
+            independent of an env or agent given the same seed, as is the one ``reset(seed=)``
+            starts.
 
     ``info["shield"]`` at every step: ``proposed``, ``executed``, ``overridden``, ``mode``
     (``"certified"``, ``"fallback"`` or ``"mixed"``), ``worst_case_cost`` (certified worst
@@ -139,7 +159,7 @@ class SafeWrapper(gym.Wrapper):
                 f"the env's horizon {self.horizon} differs from the model's {model.horizon}"
             )
         model.check_bound()
-        self.model, self.provider = model, provider
+        self.model = model
         self.initial = None if initial is None else np.asarray(initial, dtype=np.float64)
         self.preset, self.delta, self.planned_episodes = preset, delta, planned_episodes
         self.mixing, self.method = mixing, method
@@ -154,11 +174,23 @@ class SafeWrapper(gym.Wrapper):
         self.fallback = model.lift(table)
         self.counts = TransitionCounts(n_states, n_actions)
         self.statistics = ShieldStatistics()
-        self.rng = np.random.default_rng(seed)
+        self.rng = _wrapper_rng(seed)
         self._ground_costs = model.ground_costs
         self._episode: dict[str, Any] = {}
         self._state = 0
         self._t = 0
+        self._done = True  # no episode in progress
+        self.provider = provider
+
+    @property
+    def provider(self) -> PolicyProvider | None:
+        """The learner whose policies are certified; settable after construction (e.g. SB3)."""
+        return self._provider
+
+    @provider.setter
+    def provider(self, provider: PolicyProvider | None) -> None:
+        self._provider = provider
+        # π_T and π_α then test against the transitions the shield observed (DESIGN §6).
         if provider is not None and hasattr(provider, "certifier"):
             provider.certifier = self.certify  # type: ignore[attr-defined]
 
@@ -218,9 +250,9 @@ class SafeWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset the env and pick this episode's executed policy (certified, else π_A)."""
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            self.rng = _wrapper_rng(seed)
         obs, info = self.env.reset(seed=seed, options=options)
-        self._state, self._t = self._flat(obs), 0
+        self._state, self._t, self._done = self._flat(obs), 0, False
         self._choose_episode_policy()
         info = dict(info)
         info["shield"] = self._public_episode_info()
@@ -228,7 +260,7 @@ class SafeWrapper(gym.Wrapper):
 
     def step(self, action):
         """Execute an action distributed as the episode's policy, keeping ``action`` if possible."""
-        if not self._episode:
+        if not self._episode or self._done:
             raise gym.error.ResetNeeded("call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
@@ -257,21 +289,26 @@ class SafeWrapper(gym.Wrapper):
         shield = self._public_episode_info()
         shield.update(proposed=proposed, executed=executed, overridden=overridden)
         self._state, self._t = s_next, self._t + 1
+        # As TimeLimit does; it matters for an env without one (``horizon=``).
+        truncated = bool(truncated) or self._t >= self.horizon
         if terminated or truncated:
+            self._done = True
             self._end_episode()
             shield["episode"] = {k: episode[k] for k in ("steps", "overrides", "cost", "reward")}
         info["shield"] = shield
         return obs, reward, terminated, truncated, info
 
     def _proposal_distribution(self, s: int, t: int) -> np.ndarray | None:
-        """What the proposal was drawn from: the provider's word, else its episode policy."""
+        """What the proposal was drawn from, in the provider's word (None if it cannot say).
+
+        Never guessed from the episode policy: a provider that proposes some other way (e.g.
+        greedily) would make the coupling execute a distribution other than the executed
+        policy. With None the executed action is drawn from that policy afresh (exact).
+        """
         if self.provider is None:
             return None
         q = self.provider.action_distribution(s, t)
-        if q is not None:
-            return np.asarray(q, dtype=np.float64)
-        proposal = self._episode["proposal"]
-        return None if proposal is None else proposal[t, s]
+        return None if q is None else np.asarray(q, dtype=np.float64)
 
     def _end_episode(self) -> None:
         stats = self.statistics

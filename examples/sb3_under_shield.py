@@ -1,0 +1,77 @@
+"""Train a Stable-Baselines3 agent under the AlwaysSafe shield and count constraint violations.
+
+The recipe is three lines::
+
+    env = SafeWrapper(gym.make("AlwaysSafe/CliffWalking-v0"), abstract_model)
+    model = PPO("MlpPolicy", env, seed=0)
+    model.learn(20_000, callback=attach(model))
+
+``attach`` hands the shield a policy provider for the model and returns the callback that
+makes PPO learn from the actions the shield executed. Every episode the shield certifies the
+network's current policy against what it has observed, else runs the abstract policy π_A; the
+executed policy of each episode is evaluated exactly on the true model afterwards.
+
+Run ``python examples/sb3_under_shield.py`` (about a minute), ``--unshielded`` to see the same
+agent without the shield, ``--algo dqn`` or ``--env AlwaysSafe/Factored-v0`` for variants.
+Needs the ``sb3`` extra: ``pip install safe-shield[sb3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import A2C, DQN, PPO
+from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
+
+import safe_shield  # noqa: F401  (registers the AlwaysSafe/* envs)
+from safe_shield import AbstractSafetyModel, evaluate
+from safe_shield.experiments.compare import abstract_model_for, sb3_hyperparameters
+from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
+from safe_shield.wrapper import SafeWrapper
+
+ALGORITHMS = {"ppo": PPO, "a2c": A2C, "dqn": DQN}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="AlwaysSafe/CliffWalking-v0")
+    parser.add_argument("--algo", choices=sorted(ALGORITHMS), default="ppo")
+    parser.add_argument("--episodes", type=int, default=400)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--unshielded", action="store_true", help="train without the shield")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    env = gym.make(args.env)
+    cmdp = env.unwrapped.cmdp
+    abstract_model: AbstractSafetyModel = abstract_model_for(env)  # identity for cliff walking
+
+    # The recipe: shield the env, build the model on it, attach, learn.
+    shielded = None if args.unshielded else SafeWrapper(env, abstract_model, seed=args.seed)
+    recorder = EpisodePolicyRecorder(shielded or env)  # only to evaluate each episode exactly
+    model = ALGORITHMS[args.algo]("MlpPolicy", recorder, seed=args.seed,
+                                  **sb3_hyperparameters(args.algo))
+    callback = attach(model)
+    model.learn(args.episodes * cmdp.horizon,
+                callback=CallbackList([callback, StopTrainingOnMaxEpisodes(args.episodes)]))
+
+    costs = np.array([evaluate(cmdp, r.policy).cost for r in recorder.records])
+    values = np.array([evaluate(cmdp, r.policy).value for r in recorder.records])
+    tail = max(1, len(values) // 10)
+    print(f"{args.algo.upper()} on {args.env}, {len(costs)} episodes, "
+          f"{'unshielded' if shielded is None else 'shielded'}")
+    if shielded is not None:
+        stats = shielded.statistics
+        print(f"  shield: {stats.certified_episodes} certified, {stats.fallback_episodes} "
+              f"fallback (π_A) episodes; {stats.overrides} of {stats.steps} actions overridden")
+    print(f"  violations (exact expected cost > ĉ = {cmdp.cost_bound:g}): "
+          f"{int(np.sum(costs > cmdp.cost_bound + 1e-9))}")
+    print(f"  worst expected cost {costs.max():.4g}; mean expected value over the last "
+          f"{tail} episodes {values[-tail:].mean():.4g}")
+
+
+if __name__ == "__main__":
+    main()
