@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._validation import as_array, check_distributions
 from .abstraction import AbstractSafetyModel
 from .confidence import ConfidenceSet
 from .errors import InvalidModelError
@@ -98,6 +99,9 @@ def worst_case_cost(
             f" but the model's ground space is {(model.n_states, model.n_actions)}"
         )
     pi = as_time_dependent(policy, model.horizon, model.n_states, model.n_actions)
+    if initial is not None:
+        initial = as_array("initial", initial, (model.n_states,))
+        check_distributions("initial", initial)
     bound = model.cost_bound if cost_bound is None else float(cost_bound)
     start = time.perf_counter()
     if method == "recursion":

@@ -33,6 +33,15 @@ class _AbstractionAgent(TabularAgent):
         self._abstract_table = planned.abstract_table
         return planned
 
+    def state_dict(self) -> dict:
+        """The base state plus the π_A offered to a shield."""
+        return {**super().state_dict(), "abstract_table": self._abstract_table}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`."""
+        super().load_state_dict(state)
+        self._abstract_table = state.get("abstract_table")
+
     def abstract_policy(self) -> np.ndarray | None:
         """π_A (H, S̄, A) of the latest LP4 plan, offered to a shield as its fallback."""
         return self._abstract_table

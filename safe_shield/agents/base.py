@@ -17,6 +17,22 @@ from ..confidence import PRESETS, ConfidenceSet, TransitionCounts
 __all__ = ["DoublingSchedule", "TabularAgent"]
 
 
+#: Spawn key that separates an agent's stream from an env seeded with the same number
+#: (gymnasium seeds ``np_random`` as ``default_rng(seed)`` does).
+_AGENT_SPAWN_KEY = (0xA6E7,)
+
+
+def agent_rng(seed: int | None) -> np.random.Generator:
+    """The agent's own generator, independent of an env (or shield) given the same ``seed``.
+
+    Sharing the env's stream would make each proposed action depend on the noise that chose
+    the current state.
+    """
+    if seed is None:
+        return np.random.default_rng()
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=_AGENT_SPAWN_KEY))
+
+
 class DoublingSchedule:
     """Re-plan only when some state-action counter has doubled since the last plan (§5).
 
@@ -74,7 +90,7 @@ class TabularAgent(ABC):
         self.preset, self.delta, self.episodes = preset, delta, episodes
         self.counts = TransitionCounts(n_states, n_actions)
         self.schedule = DoublingSchedule(n_states, n_actions)
-        self.rng = np.random.default_rng(seed)
+        self.rng = agent_rng(seed)
         self._policy: np.ndarray | None = None
         self.last_plan: dict[str, Any] = {}
         self.plans = 0
