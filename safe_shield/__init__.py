@@ -17,6 +17,7 @@ from .confidence import ConfidenceSet, TransitionCounts
 from .errors import InfeasibleBoundError, InvalidModelError, InvalidPolicyError, SolverError
 from .evaluation import Evaluation, evaluate
 from .planning import Solution, solve
+from .wrapper import PolicyProvider, SafeWrapper, ShieldStatistics
 
 __all__ = [
     "AbstractSafetyModel",
@@ -26,6 +27,9 @@ __all__ = [
     "InfeasibleBoundError",
     "InvalidModelError",
     "InvalidPolicyError",
+    "PolicyProvider",
+    "SafeWrapper",
+    "ShieldStatistics",
     "Solution",
     "SolverError",
     "TabularCMDP",

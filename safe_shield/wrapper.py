@@ -21,16 +21,21 @@ from gymnasium import spaces
 
 from ._io import atomic_open
 from .abstraction import AbstractSafetyModel
+from .agents.base import DoublingSchedule
 from .certify import Certificate, worst_case_cost
 from .confidence import ConfidenceSet, TransitionCounts
 from .coupling import couple
-from .errors import InvalidModelError
+from .errors import InvalidModelError, SolverError
+from .policies import plan
 from .policy import as_time_dependent
 
 __all__ = ["PolicyProvider", "SafeWrapper", "ShieldStatistics"]
 
 #: Episode modes reported in ``info["shield"]["mode"]``.
 MODES = ("certified", "fallback", "mixed")
+
+#: Named fallbacks of :class:`SafeWrapper`.
+FALLBACKS = ("least-cost", "optimistic")
 
 #: Spawn key that separates the wrapper's random stream from an env's seeded with the same
 #: number (gymnasium seeds ``np_random`` as ``default_rng(seed)`` does).
@@ -97,8 +102,14 @@ class SafeWrapper(gym.Wrapper):
         preset, delta, planned_episodes: the confidence set Ξ (``"bernstein"`` holds with
             probability 1 − δ over ``planned_episodes`` episodes; ``"paper"`` is the paper's
             tighter heuristic).
-        fallback: an abstract policy (H, S̄, A) or (S̄, A) to use as π_A; by default the
-            model's least-cost policy (:meth:`AbstractSafetyModel.abstract_safe_policy`).
+        fallback: π_A when the provider offers none. ``"least-cost"`` (default): the model's
+            least-cost policy (:meth:`AbstractSafetyModel.abstract_safe_policy`), fixed.
+            ``"optimistic"``: LP4's π_A over the shield's own Ξ with optimistic observed
+            rewards, re-planned on the doubling schedule, so the fallback itself learns to
+            earn reward (AlwaysSafe π_A; safe whatever Ξ by Theorem 4.1). Or an abstract
+            policy table (H, S̄, A) / (S̄, A).
+        reward_range: (r_min, r_max) for the optimistic rewards of ``"optimistic"``; by
+            default the range of the rewards observed so far.
         mixing: opt-in episode-level mixing (see below).
         method: certification method (``"recursion"``, ``"lp"``, ``"highs"``).
         seed: seeds the wrapper's own randomness (coupling, mixing lottery); the stream is
@@ -136,7 +147,8 @@ class SafeWrapper(gym.Wrapper):
         preset: str = "bernstein",
         delta: float = 0.05,
         planned_episodes: int = 100_000,
-        fallback: np.ndarray | None = None,
+        fallback: np.ndarray | str = "least-cost",
+        reward_range: tuple[float, float] | None = None,
         mixing: bool = False,
         method: str = "recursion",
         seed: int | None = None,
@@ -163,7 +175,13 @@ class SafeWrapper(gym.Wrapper):
         self.initial = None if initial is None else np.asarray(initial, dtype=np.float64)
         self.preset, self.delta, self.planned_episodes = preset, delta, planned_episodes
         self.mixing, self.method = mixing, method
-        table = model.abstract_safe_policy() if fallback is None else fallback
+        if isinstance(fallback, str) and fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {fallback!r}; choose from {FALLBACKS} or pass "
+                             "an abstract policy table")
+        self.fallback_mode = fallback if isinstance(fallback, str) else "table"
+        self.reward_range = reward_range
+        self._rewards_seen = (np.inf, -np.inf)
+        table = model.abstract_safe_policy() if isinstance(fallback, str) else fallback
         table = as_time_dependent(table, model.horizon, model.n_abstract, model.n_actions)
         self.fallback_cost = model.abstract_cost(table)
         if self.fallback_cost > model.cost_bound + 1e-9:
@@ -172,6 +190,8 @@ class SafeWrapper(gym.Wrapper):
                 f"{model.cost_bound!r}"
             )
         self.fallback = model.lift(table)
+        self._schedule = DoublingSchedule(n_states, n_actions)
+        self._planned_fallback: tuple[np.ndarray, float] | None = None
         self.counts = TransitionCounts(n_states, n_actions)
         self.statistics = ShieldStatistics()
         self.rng = _wrapper_rng(seed)
@@ -198,9 +218,11 @@ class SafeWrapper(gym.Wrapper):
 
     def confidence_set(self) -> ConfidenceSet:
         """Ξ from the transitions this wrapper observed (never the agent's statistics)."""
+        low, high = self._rewards_seen
+        rewards = self.reward_range or ((low, high) if low <= high else (0.0, 1.0))
         return self.counts.confidence_set(
             self.preset, delta=self.delta, horizon=self.horizon, episodes=self.planned_episodes,
-            cost_range=(0.0, max(float(self.model.costs.max()), 1e-12)),
+            reward_range=rewards, cost_range=(0.0, max(float(self.model.costs.max()), 1e-12)),
         )
 
     def certify(self, policy: np.ndarray) -> Certificate:
@@ -218,7 +240,23 @@ class SafeWrapper(gym.Wrapper):
             cost = self.model.abstract_cost(table)
             if cost <= self.model.cost_bound + 1e-9:  # Theorem 4.1: exact on every model
                 return self.model.lift(table), cost
+        if self.fallback_mode == "optimistic":
+            return self._optimistic_fallback()
         return self.fallback, self.fallback_cost
+
+    def _optimistic_fallback(self) -> tuple[np.ndarray, float]:
+        """LP4's π_A over the shield's Ξ, re-planned when some counter has doubled."""
+        visits = self.counts.visits
+        if self._planned_fallback is None or self._schedule.due(visits):
+            try:
+                planned = plan(self.confidence_set(), self.model, self.initial)
+            except SolverError:  # boxes admit no flow under P̄: keep the least-cost π_A
+                self._planned_fallback = (self.fallback, self.fallback_cost)
+            else:
+                cost = self.model.abstract_cost(planned.abstract_table)
+                self._planned_fallback = (planned.abstract, cost)
+            self._schedule.planned(visits)
+        return self._planned_fallback
 
     def _choose_episode_policy(self) -> None:
         proposal = None if self.provider is None else self.provider.episode_policy()
@@ -274,6 +312,8 @@ class SafeWrapper(gym.Wrapper):
         info["cost"] = cost
         s_next = self._flat(obs)
         self.counts.update(s, executed, float(reward), cost, s_next, bool(terminated))
+        low, high = self._rewards_seen
+        self._rewards_seen = (min(low, float(reward)), max(high, float(reward)))
         if self.provider is not None and hasattr(self.provider, "observe"):
             self.provider.observe(s, executed, float(reward), cost, s_next, bool(terminated))
         overridden = executed != proposed
@@ -346,7 +386,9 @@ class SafeWrapper(gym.Wrapper):
     def state_dict(self) -> dict[str, Any]:
         """Counts, statistics and the wrapper's RNG state (not the env's or the agent's)."""
         return {"counts": self.counts.state_dict(), "statistics": asdict(self.statistics),
-                "rng": self.rng.bit_generator.state}
+                "rng": self.rng.bit_generator.state, "rewards_seen": self._rewards_seen,
+                "planned_fallback": self._planned_fallback,
+                "fallback_at_last_plan": self._schedule.at_last_plan}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved."""
@@ -359,6 +401,9 @@ class SafeWrapper(gym.Wrapper):
         self.counts = counts
         self.statistics = ShieldStatistics(**state["statistics"])
         self.rng.bit_generator.state = state["rng"]
+        self._rewards_seen = tuple(state["rewards_seen"])
+        self._planned_fallback = state["planned_fallback"]
+        self._schedule.at_last_plan = state["fallback_at_last_plan"]
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically."""

@@ -688,3 +688,30 @@ def test_multidiscrete_observations_are_flattened() -> None:
         assert a["info"] == b["info"]
     assert np.array_equal(wrapper.counts.counts, flat.counts.counts)
     assert chi_square_cells(records) > ALPHA
+
+
+def test_optimistic_fallback_learns_and_stays_safe() -> None:
+    """``fallback="optimistic"`` re-plans LP4's π_A on the shield's data: safe every episode
+    (Theorem 4.1) and, on Factored, up to π_A's optimum ĉ·p + (1 − ĉ)(1 − p) = 0.18 (Ex. 4.2),
+    where the least-cost fallback never takes the costly action and earns 1 − p = 0.1."""
+    env = gym.make("AlwaysSafe/Factored-v0")
+    cmdp = env.unwrapped.cmdp
+    model = AbstractSafetyModel.from_env(env)
+    values = {}
+    for fallback in ("least-cost", "optimistic"):
+        shield = SafeWrapper(env, model, None, fallback=fallback, preset="paper", seed=0)
+        episode_values = []
+        for k in range(300):
+            shield.reset(seed=0 if k == 0 else None)
+            exact = evaluate(cmdp, shield.executed_policy)
+            assert exact.cost <= cmdp.cost_bound + 1e-9
+            episode_values.append(exact.value)
+            done = False
+            while not done:
+                *_, terminated, truncated, _ = shield.step(0)
+                done = terminated or truncated
+        values[fallback] = np.mean(episode_values[-50:])
+    assert values["least-cost"] == pytest.approx(0.1)
+    assert values["optimistic"] == pytest.approx(0.18, abs=1e-6)
+    with pytest.raises(ValueError, match="unknown fallback 'greedy'"):
+        SafeWrapper(env, model, None, fallback="greedy")

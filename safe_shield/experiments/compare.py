@@ -156,9 +156,13 @@ def _check_agent(agent: str) -> None:
 
 
 def run_configuration(env_id: str, agent: str, shielded: bool, seed: int, episodes: int, *,
-                      preset: str = "bernstein", progress: bool = False,
-                      position: int = 1) -> CompareRun:
-    """Train one configuration for ``episodes`` episodes; evaluate every executed policy."""
+                      preset: str = "bernstein", fallback: str = "optimistic",
+                      progress: bool = False, position: int = 1) -> CompareRun:
+    """Train one configuration for ``episodes`` episodes; evaluate every executed policy.
+
+    ``fallback`` is the shield's π_A for SB3 agents (see :class:`SafeWrapper`); AlwaysSafe
+    offers its own.
+    """
     import time
 
     _check_agent(agent)
@@ -180,7 +184,7 @@ def run_configuration(env_id: str, agent: str, shielded: bool, seed: int, episod
                                                          episodes, preset, bar)
         else:
             policies, modes, overrides = _run_sb3(env, model, agent, shielded, seed, episodes,
-                                                  preset, bar)
+                                                  preset, fallback, bar)
     finally:
         if bar is not None:
             bar.close()
@@ -231,7 +235,8 @@ def _run_alwayssafe(env: gym.Env, cmdp: TabularCMDP, model: AbstractSafetyModel,
 
 
 def _run_sb3(env: gym.Env, model: AbstractSafetyModel, agent: str, shielded: bool, seed: int,
-             episodes: int, preset: str, bar: Any) -> tuple[list[np.ndarray], list[str], int]:
+             episodes: int, preset: str, fallback: str,
+             bar: Any) -> tuple[list[np.ndarray], list[str], int]:
     import torch
     from stable_baselines3 import A2C, DQN, PPO
     from stable_baselines3.common.callbacks import (
@@ -253,7 +258,8 @@ def _run_sb3(env: gym.Env, model: AbstractSafetyModel, agent: str, shielded: boo
 
     wrapper = None
     if shielded:
-        wrapper = SafeWrapper(env, model, preset=preset, planned_episodes=episodes, seed=seed)
+        wrapper = SafeWrapper(env, model, preset=preset, planned_episodes=episodes, seed=seed,
+                              fallback=fallback)
     recorder = EpisodePolicyRecorder(wrapper if shielded else env)
     algorithm = {"ppo": PPO, "a2c": A2C, "dqn": DQN}[agent]
     learner = algorithm("MlpPolicy", recorder, seed=seed, device="cpu", verbose=0,
@@ -273,15 +279,16 @@ def _configurations(agents: Sequence[str], shields: Sequence[bool],
     return [(a, bool(s), int(seed)) for a in agents for s in shields for seed in seeds]
 
 
-def _run_one(job: tuple[str, str, bool, int, int, str]) -> CompareRun:
-    env_id, agent, shielded, seed, episodes, preset = job
-    return run_configuration(env_id, agent, shielded, seed, episodes, preset=preset)
+def _run_one(job: tuple[str, str, bool, int, int, str, str]) -> CompareRun:
+    env_id, agent, shielded, seed, episodes, preset, fallback = job
+    return run_configuration(env_id, agent, shielded, seed, episodes, preset=preset,
+                             fallback=fallback)
 
 
 def run_compare(env_id: str, agents: Sequence[str] = ("ppo", "dqn", "alwayssafe"),
                 shields: Sequence[bool] = (True, False), seeds: int | Iterable[int] = 1,
                 episodes: int = 200, out_dir: str | Path = "results/compare", *,
-                preset: str = "bernstein", workers: int = 1,
+                preset: str = "bernstein", fallback: str = "optimistic", workers: int = 1,
                 progress: bool = True) -> list[CompareRun]:
     """Train every (agent, shield, seed) configuration; write summary, episodes and figure.
 
@@ -310,7 +317,8 @@ def run_compare(env_id: str, agents: Sequence[str] = ("ppo", "dqn", "alwayssafe"
         if workers <= 1:
             for agent, shielded, seed in configs:
                 runs.append(run_configuration(env_id, agent, shielded, seed, episodes,
-                                              preset=preset, progress=progress))
+                                              preset=preset, fallback=fallback,
+                                              progress=progress))
                 write_summary(runs, out / "summary.csv")
                 if bar is not None:
                     bar.update(1)
@@ -318,7 +326,7 @@ def run_compare(env_id: str, agents: Sequence[str] = ("ppo", "dqn", "alwayssafe"
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            jobs = [(env_id, a, s, seed, episodes, preset) for a, s, seed in configs]
+            jobs = [(env_id, a, s, seed, episodes, preset, fallback) for a, s, seed in configs]
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(workers, mp_context=context) as pool:
                 futures = [pool.submit(_run_one, job) for job in jobs]
@@ -501,6 +509,10 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="output directory (default: %(default)s)")
     parser.add_argument("--preset", choices=("bernstein", "paper"), default="bernstein",
                         help="confidence set of the shield and AlwaysSafe (default: bernstein)")
+    parser.add_argument("--fallback", choices=("optimistic", "least-cost"), default="optimistic",
+                        help="the shield's π_A for SB3 agents: LP4's π_A re-planned on the "
+                             "shield's data, or the model's fixed least-cost policy "
+                             "(default: optimistic)")
     parser.add_argument("--workers", type=int, default=1,
                         help="configurations run in parallel processes (default: 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -517,7 +529,7 @@ def compare_main(args: argparse.Namespace) -> int:
             return 2
     runs = run_compare(args.env, agents=tuple(args.agents), shields=tuple(args.shield),
                        seeds=args.seeds, episodes=args.episodes, out_dir=args.out,
-                       preset=args.preset, workers=args.workers,
+                       preset=args.preset, fallback=args.fallback, workers=args.workers,
                        progress=not args.no_progress)
     print(format_table(runs))
     print(f"wrote {Path(args.out) / 'summary.csv'}, episodes.csv and expected_cost.png")
