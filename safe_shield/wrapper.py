@@ -102,12 +102,13 @@ class SafeWrapper(gym.Wrapper):
         preset, delta, planned_episodes: the confidence set Ξ (``"bernstein"`` holds with
             probability 1 − δ over ``planned_episodes`` episodes; ``"paper"`` is the paper's
             tighter heuristic).
-        fallback: π_A when the provider offers none. ``"least-cost"`` (default): the model's
-            least-cost policy (:meth:`AbstractSafetyModel.abstract_safe_policy`), fixed.
-            ``"optimistic"``: LP4's π_A over the shield's own Ξ with optimistic observed
-            rewards, re-planned on the doubling schedule, so the fallback itself learns to
-            earn reward (AlwaysSafe π_A; safe whatever Ξ by Theorem 4.1). Or an abstract
-            policy table (H, S̄, A) / (S̄, A).
+        fallback: π_A when the provider offers none. ``"least-cost"`` (default, also
+            ``None``): the model's least-cost policy
+            (:meth:`AbstractSafetyModel.abstract_safe_policy`), fixed. ``"optimistic"``:
+            LP4's π_A over the shield's own Ξ with optimistic observed rewards, re-planned
+            on the doubling schedule, so the fallback itself learns to earn reward
+            (AlwaysSafe π_A; safe whatever Ξ by Theorem 4.1). Or an abstract policy table
+            (H, S̄, A) / (S̄, A).
         reward_range: (r_min, r_max) for the optimistic rewards of ``"optimistic"``; by
             default the range of the rewards observed so far.
         mixing: opt-in episode-level mixing (see below).
@@ -147,7 +148,7 @@ class SafeWrapper(gym.Wrapper):
         preset: str = "bernstein",
         delta: float = 0.05,
         planned_episodes: int = 100_000,
-        fallback: np.ndarray | str = "least-cost",
+        fallback: np.ndarray | str | None = "least-cost",
         reward_range: tuple[float, float] | None = None,
         mixing: bool = False,
         method: str = "recursion",
@@ -175,6 +176,8 @@ class SafeWrapper(gym.Wrapper):
         self.initial = None if initial is None else np.asarray(initial, dtype=np.float64)
         self.preset, self.delta, self.planned_episodes = preset, delta, planned_episodes
         self.mixing, self.method = mixing, method
+        if fallback is None:
+            fallback = "least-cost"
         if isinstance(fallback, str) and fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; choose from {FALLBACKS} or pass "
                              "an abstract policy table")
