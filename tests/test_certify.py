@@ -36,7 +36,7 @@ from safe_shield import (
     worst_case_cost,
 )
 
-PROPERTY = settings(max_examples=40, deadline=None,
+PROPERTY = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -68,7 +68,7 @@ def test_recursion_equals_highs_lp(inst, scale, known):
     assert rec.worst_case_cost == pytest.approx(lp.worst_case_cost, abs=1e-6)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(inst=instances(), scale=SCALES, known=st.booleans())
 def test_recursion_equals_pyomo_lp(inst, scale, known):
     cs, pi, _ = _setup(inst, scale)
@@ -242,3 +242,35 @@ def test_unknown_method_is_rejected():
     m, model, cs = _factored_box()
     with pytest.raises(ValueError, match="unknown certification method 'exact'"):
         worst_case_cost(np.full((2, 6, 2), 0.5), cs, model, "exact")
+
+
+@pytest.mark.parametrize("method", ["recursion", "highs", "lp"])
+@pytest.mark.parametrize("known", [True, False])
+def test_boxes_may_reach_what_the_abstract_model_cannot(method, known):
+    # Factored with H = 4, and Ξ exact except that the (truly terminal) x = 2 states were never
+    # observed, so their boxes are [0, 1]: the adversary may send the agent from x = 2 back to
+    # x = 1, which P̄ says is impossible. With a at rate q everywhere the cost is q at t = 1
+    # (x = 1), 0 at t = 2 (x = 2), and q again at t = 3: worst case 2q. LP5 must not prune
+    # states by P̄-reachability (it has no C11).
+    m = factored_cmdp(0.9, 4, 0.1)
+    model = AbstractSafetyModel.from_cmdp(m, FACTORED_PHI)
+    lower, upper = m.transitions.copy(), m.transitions.copy()
+    lower[4:], upper[4:] = 0.0, 1.0
+    cs = ConfidenceSet(lower, upper)  # no terminal rows known
+    q = 0.3
+    pi = np.tile([q, 1 - q], (6, 1))
+    cert = worst_case_cost(pi, cs, model, method, initial=m.initial if known else None)
+    assert cert.worst_case_cost == pytest.approx(2 * q, abs=1e-7)
+
+
+@pytest.mark.parametrize(
+    ("initial", "match"),
+    [(np.ones(3) / 3, r"`initial` must have shape \(6,\)"),
+     (np.ones(6), r"`initial`.*sums to"),
+     (np.array([0.5, 0.6, 0.0, 0.0, 0.0, -0.1]), r"`initial`\[5\] is negative")],
+)
+@pytest.mark.parametrize("method", ["recursion", "highs"])
+def test_bad_initial_distribution_is_rejected(initial, match, method):
+    m, model, cs = _factored_box()
+    with pytest.raises(InvalidModelError, match=match):
+        worst_case_cost(np.full((2, 6, 2), 0.5), cs, model, method, initial=initial)

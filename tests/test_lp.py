@@ -17,6 +17,7 @@ from models import (
     FACTORED_PHI,
     X1Y0,
     X1Y1,
+    exact_cost,
     factored_cmdp,
     instances,
     min_cost_chain,
@@ -86,9 +87,11 @@ def test_lp1_cliff_mixes_two_routes(backend):
     sol = ss.solve(m, backend=backend)
     assert sol.value == pytest.approx(-10.0, abs=1e-6)
     assert sol.cost <= 2 + 1e-9
-    # The exact value and cost are the policy's, recomputed by an independent evaluation.
-    ev = ss.evaluate(m, sol.policy)
-    assert (ev.value, ev.cost) == (sol.value, sol.cost)
+    # The reported cost is the policy's exact cost (forward occupancy computation here).
+    assert sol.cost == pytest.approx(exact_cost(m.transitions, m.costs, m.initial, sol.policy),
+                                     abs=1e-9)
+    assert sol.value == pytest.approx(exact_cost(m.transitions, m.rewards, m.initial,
+                                                 sol.policy), abs=1e-9)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -176,7 +179,7 @@ def test_lp3_equals_lp1_on_factored(backend):
     assert lp3(m, model).solve(backend).objective == pytest.approx(0.2, abs=1e-7)
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(inst=instances())
 def test_lp3_equals_lp1_under_cost_model_irrelevant_abstractions(inst):
     one = lp1(inst.cmdp).solve("highs").objective

@@ -30,7 +30,7 @@ P, E, C_HAT = 0.9, 0.05, 0.1
 # ----------------------------------------------------------------------------- Theorem 4.1
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(inst=instances(), scale=SCALES, shifted=st.booleans(), known=st.booleans())
 def test_theorem_4_1_abstract_policy_is_safe_on_the_true_model(inst, scale, shifted, known):
     # π_A's abstract occupancy meets ĉ under the known P̄, and its lift has exactly that cost
