@@ -48,24 +48,36 @@ class Certificate:
 
 def robust_cost(policy: np.ndarray, lower: np.ndarray, upper: np.ndarray, costs: np.ndarray,
                 initial: np.ndarray | None, blocks: np.ndarray | None = None,
-                block_initial: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+                block_initial: np.ndarray | None = None,
+                block_mass: np.ndarray | None = None) -> tuple[float, np.ndarray]:
     """Robust backward induction for the worst-case expected cost; returns (cost, V (H+1, S)).
 
     ``policy`` (H, S, A), boxes (S, A, S), ``costs`` (S, A). With ``initial`` (S,) the start
     distribution is known; with ``initial=None`` it is any distribution whose block sums over
     ``blocks`` (= φ, (S,)) equal ``block_initial`` (S̄,), so the adversary starts each block in
-    its worst ground state.
+    its worst ground state. With ``block_mass`` (S, A, S̄) the successors' mass in each block
+    is fixed too (:meth:`ConfidenceSet.within_abstraction`), and the greedy fill runs block
+    by block.
     """
     h, n_s, _ = policy.shape
     room = upper - lower
-    remaining = 1.0 - lower.sum(axis=-1)  # (S, A)
+    if block_mass is None:
+        group = np.zeros(n_s, dtype=np.int64)
+        remaining = (1.0 - lower.sum(axis=-1))[..., None]  # (S, A, 1): one block
+    else:
+        group = np.asarray(blocks)
+        remaining = block_mass - lower @ np.eye(block_mass.shape[-1])[group]  # (S, A, S̄)
     values = np.zeros((h + 1, n_s))
     for t in range(h - 1, -1, -1):
         v_next = values[t + 1]
-        order = np.argsort(-v_next, kind="stable")
+        # Successors grouped by block, each block in decreasing V: the greedy order.
+        order = np.lexsort((-v_next, group))
+        sorted_group = group[order]
         room_sorted = room[:, :, order]
         before = np.cumsum(room_sorted, axis=-1) - room_sorted
-        extra = np.clip(remaining[..., None] - before, 0.0, room_sorted)
+        if block_mass is not None:  # restart the cumulative room at each block
+            before = before - before[:, :, np.searchsorted(sorted_group, sorted_group)]
+        extra = np.clip(remaining[:, :, sorted_group] - before, 0.0, room_sorted)
         q = costs + lower @ v_next + extra @ v_next[order]
         values[t] = np.einsum("sa,sa->s", policy[t], q)
     if initial is not None:
@@ -83,6 +95,7 @@ def worst_case_cost(
     *,
     initial: np.ndarray | None = None,
     cost_bound: float | None = None,
+    tighten: bool = False,
 ) -> Certificate:
     """Certify ``policy`` ((H, S, A) or (S, A)): its maximum expected cost over Ξ (LP5).
 
@@ -90,6 +103,10 @@ def worst_case_cost(
     adversarial among the ground states of each abstract state, weighted by μ̄. The cost is
     the abstract cost C̄(φ(s), a), exact on every model in Ξ by Def. 3.1. ``cost_bound``
     defaults to the model's ĉ.
+
+    ``tighten=True`` (beyond the paper, off by default) also fixes each successor block's mass
+    to the known P̄ (DESIGN §3): the true model satisfies it, so the test stays sound and
+    passes more policies; with the identity abstraction Ξ collapses to the known model.
     """
     if method not in METHODS:
         raise ValueError(f"unknown certification method {method!r}; choose from {METHODS}")
@@ -104,11 +121,13 @@ def worst_case_cost(
         check_distributions("initial", initial)
     bound = model.cost_bound if cost_bound is None else float(cost_bound)
     start = time.perf_counter()
+    box = confidence_set.within_abstraction(model) if tighten else confidence_set
     if method == "recursion":
-        value, _ = robust_cost(pi, confidence_set.lower, confidence_set.upper, model.ground_costs,
-                               initial, model.phi, model.initial)
+        mass = model.transitions[model.phi] if tighten else None
+        value, _ = robust_cost(pi, box.lower, box.upper, model.ground_costs, initial, model.phi,
+                               model.initial, mass)
     else:
         backend = "pyomo" if method == "lp" else "highs"
-        value = lp5(pi, confidence_set, model, initial).solve(backend).objective
+        value = lp5(pi, box, model, initial, block_sums=tighten).solve(backend).objective
     seconds = time.perf_counter() - start
     return Certificate(value, bound, value <= bound + EXACT_SLACK, method, seconds)

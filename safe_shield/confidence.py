@@ -145,6 +145,23 @@ class ConfidenceSet:
         """The set holding exactly one model (``lower = upper = transitions``)."""
         return cls(transitions, transitions, estimate=transitions, **kwargs)  # type: ignore[arg-type]
 
+    def within_abstraction(self, model) -> ConfidenceSet:
+        """The boxes to intersect with the known block sums Σ_{s' ∈ φ⁻¹(b)} P(s'|s,a) = P̄(b|φ(s),a).
+
+        The true model meets these sums exactly (Def. 3.1), so the intersection still holds it
+        and stays rectangular in (s, a). Where a box cannot meet a block's sum (the data
+        disagree with the known model) that block keeps only its sum: bounds [0, 1]. The sums
+        themselves are imposed by the certifier (``worst_case_cost(..., tighten=True)``).
+        """
+        lower, upper = np.array(self.lower), np.array(self.upper)
+        mass = model.transitions[model.phi]  # (S, A, S̄)
+        onehot = np.eye(model.n_abstract)[model.phi]  # (S, S̄)
+        broken = (lower @ onehot > mass + 1e-12) | (upper @ onehot < mass - 1e-12)
+        loose = broken[:, :, model.phi]  # (S, A, S): successor's block is broken
+        lower[loose], upper[loose] = 0.0, 1.0
+        return ConfidenceSet(lower, upper, reward=self.reward, cost=self.cost,
+                             terminal=self.terminal)
+
     def contains(self, transitions: np.ndarray, atol: float = 1e-12) -> bool:
         """Whether the transition model ``transitions`` (S, A, S) lies in Ξ."""
         p = np.asarray(transitions)

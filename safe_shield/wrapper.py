@@ -113,6 +113,8 @@ class SafeWrapper(gym.Wrapper):
             default the range of the rewards observed so far.
         mixing: opt-in episode-level mixing (see below).
         method: certification method (``"recursion"``, ``"lp"``, ``"highs"``).
+        tighten: also impose the known abstract block sums on Ξ when certifying (sound,
+            beyond the paper; :func:`~safe_shield.certify.worst_case_cost`).
         seed: seeds the wrapper's own randomness (coupling, mixing lottery); the stream is
             independent of an env or agent given the same seed, as is the one ``reset(seed=)``
             starts.
@@ -152,6 +154,7 @@ class SafeWrapper(gym.Wrapper):
         reward_range: tuple[float, float] | None = None,
         mixing: bool = False,
         method: str = "recursion",
+        tighten: bool = False,
         seed: int | None = None,
     ) -> None:
         super().__init__(env)
@@ -175,7 +178,7 @@ class SafeWrapper(gym.Wrapper):
         self.model = model
         self.initial = None if initial is None else np.asarray(initial, dtype=np.float64)
         self.preset, self.delta, self.planned_episodes = preset, delta, planned_episodes
-        self.mixing, self.method = mixing, method
+        self.mixing, self.method, self.tighten = mixing, method, tighten
         if fallback is None:
             fallback = "least-cost"
         if isinstance(fallback, str) and fallback not in FALLBACKS:
@@ -231,7 +234,7 @@ class SafeWrapper(gym.Wrapper):
     def certify(self, policy: np.ndarray) -> Certificate:
         """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5)."""
         return worst_case_cost(policy, self.confidence_set(), self.model, self.method,
-                               initial=self.initial)
+                               initial=self.initial, tighten=self.tighten)
 
     def _fallback(self) -> tuple[np.ndarray, float]:
         """π_A for this episode: the provider's abstract policy if it is safe, else our own."""

@@ -14,6 +14,7 @@ __all__ = [
     "Occupancies",
     "abstract_flow",
     "abstraction_link",
+    "known_block_sums",
     "box_rows_needed",
     "fix_unreachable",
     "cost_bound",
@@ -186,6 +187,29 @@ def box_rows_needed(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, n
     # 1e-12 absorbs the rounding of 1 − (1 − 1/n) against 1/n; a row dropped inside that
     # margin relaxes the box by at most 1e-12 · y.
     return upper < 1.0 - others - 1e-12, lower > 0.0
+
+
+def known_block_sums(lp: LinearProgram, occ: Occupancies, phi: np.ndarray,
+               abstract_transitions: np.ndarray) -> None:
+    """Known block sums (DESIGN §3 tightening, not in the paper):
+    ``Σ_{s' ∈ φ⁻¹(b)} x_t(s,a,s') = P̄(b|φ(s),a) · y_t(s,a)``."""
+    h, n_s, n_a = occ.horizon, occ.n_states, occ.n_actions
+    phi = np.asarray(phi)
+    n_abs = abstract_transitions.shape[0]
+    t, s, a, s2 = np.indices((h, n_s, n_a, n_s))
+    x_rows = ((t * n_s + s) * n_a + a) * n_abs + phi[s2]
+    y_rows = np.arange(h * n_s * n_a)[:, None] * n_abs + np.arange(n_abs)[None, :]
+    y_cols = np.broadcast_to(occ.y.columns().reshape(-1, 1), y_rows.shape)
+    mass = np.broadcast_to(abstract_transitions[phi][None], (h, n_s, n_a, n_abs))
+    n = h * n_s * n_a * n_abs
+    lp.add_constraints(
+        "C5bar",
+        np.concatenate([x_rows.ravel(), y_rows.ravel()]),
+        np.concatenate([occ.x.columns().ravel(), y_cols.ravel()]),
+        np.concatenate([np.ones(x_rows.size), -mass.ravel()]),
+        np.zeros(n), np.zeros(n), _grid(h, n_s, n_a, n_abs), ("t", "s", "a", "sbar"),
+        "successor mass per abstract state equals the known P̄",
+    )
 
 
 def abstraction_link(lp: LinearProgram, occ: Occupancies, phi: np.ndarray) -> None:

@@ -25,6 +25,7 @@ from .constraints import (
     fixed_policy,
     flow_conservation,
     initial_distribution,
+    known_block_sums,
     occupancy_link,
     reachable,
     transition_box,
@@ -116,16 +117,20 @@ def lp4(confidence, model, initial: np.ndarray | None,
     return lp
 
 
-def lp5(policy: np.ndarray, confidence, model, initial: np.ndarray | None) -> LinearProgram:
+def lp5(policy: np.ndarray, confidence, model, initial: np.ndarray | None, *,
+        block_sums: bool = False) -> LinearProgram:
     """LP5: the worst-case expected abstract cost of a fixed ground policy over Ξ.
 
     With ``initial=None`` the ground start is chosen adversarially within μ̄ (C4's abstract form).
+    ``block_sums=True`` adds the known block sums (group ``C5bar``, beyond the paper).
     """
     lp, occ = _ground_flow("LP5", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
     _boxes(lp, occ, confidence.lower, confidence.upper)
     _abstract(lp, occ, model, initial, flow=False)
     fixed_policy(lp, occ, policy)  # C12
+    if block_sums:
+        known_block_sums(lp, occ, model.phi, model.transitions)
     assert occ.z is not None
     lp.add_objective(occ.z, model.costs)
     return lp

@@ -1,0 +1,107 @@
+"""The optional tightening of Ξ by the known abstract block sums (DESIGN §3, beyond the paper).
+
+Expected values come from independent methods: the LP with the block-sum rows (HiGHS) for
+the recursion, exact evaluation on models that satisfy the block sums, and the untightened
+worst case as an upper bound.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from models import SCALES, box_around, instances, random_policy, sample_in_box
+
+from safe_shield import (
+    AbstractSafetyModel,
+    ConfidenceSet,
+    SafeWrapper,
+    TransitionCounts,
+    evaluate,
+    solve,
+    worst_case_cost,
+)
+
+PROPERTY = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _setup(inst, scale: float):
+    rng = inst.rng(7)
+    lower, upper = box_around(inst.cmdp.transitions, rng, scale)
+    cs = ConfidenceSet(lower, upper, estimate=sample_in_box(lower, upper, rng),
+                       terminal=inst.cmdp.terminal)
+    pi = random_policy(rng, inst.cmdp.horizon, inst.cmdp.n_states, inst.cmdp.n_actions)
+    return cs, pi, rng
+
+
+@PROPERTY
+@given(inst=instances(), scale=SCALES, known=st.booleans())
+def test_tightened_recursion_equals_the_lp_and_is_sound(inst, scale, known) -> None:
+    cs, pi, rng = _setup(inst, scale)
+    initial = inst.cmdp.initial if known else None
+    tight = worst_case_cost(pi, cs, inst.model, initial=initial, tighten=True)
+    lp = worst_case_cost(pi, cs, inst.model, "highs", initial=initial, tighten=True)
+    loose = worst_case_cost(pi, cs, inst.model, initial=initial)
+    assert tight.worst_case_cost == pytest.approx(lp.worst_case_cost, abs=1e-6)
+    assert tight.worst_case_cost <= loose.worst_case_cost + 1e-9
+    # The true model meets the block sums and lies in the box: its exact cost is covered.
+    truth = inst.cmdp.replace(costs=inst.model.ground_costs)
+    if known:
+        assert evaluate(truth, pi).cost <= tight.worst_case_cost + 1e-9
+
+
+def test_identity_abstraction_collapses_to_the_known_model() -> None:
+    """With φ = identity the block sums are P itself: the worst case is the exact cost,
+    whatever the counts (here: none at all, every box [0, 1])."""
+    cmdp = gym.make("AlwaysSafe/CliffWalking-v0").unwrapped.cmdp
+    model = AbstractSafetyModel.from_cmdp(cmdp, np.arange(cmdp.n_states))
+    empty = TransitionCounts(cmdp.n_states, cmdp.n_actions).confidence_set()
+    policy = solve(cmdp).policy
+    tight = worst_case_cost(policy, empty, model, initial=cmdp.initial, tighten=True)
+    assert tight.worst_case_cost == pytest.approx(evaluate(cmdp, policy).cost, abs=1e-9)
+    assert not worst_case_cost(policy, empty, model, initial=cmdp.initial).certified
+
+
+def test_boxes_that_contradict_the_model_keep_only_the_block_sums() -> None:
+    """Factored, x kept: from x = 0 all mass goes to x = 1. A box that allows at most 0.5 there
+    cannot hold; that block is loosened to [0, 1] and only its sum (1) remains."""
+    env = gym.make("AlwaysSafe/Factored-v0")
+    cmdp = env.unwrapped.cmdp
+    model = AbstractSafetyModel.from_env(env)
+    lower = np.zeros_like(cmdp.transitions)
+    upper = np.ones_like(cmdp.transitions)
+    upper[0, :, 2:4] = 0.25  # (1, 0) and (1, 1) each at most 0.25: block x = 1 at most 0.5
+    cs = ConfidenceSet(lower, upper, terminal=cmdp.terminal)
+    loosened = cs.within_abstraction(model)
+    np.testing.assert_array_equal(loosened.upper[0, :, 2:4], 1.0)
+    np.testing.assert_array_equal(loosened.upper[1], cs.upper[1])
+    # π: always a. Worst case over (y' | x = 0): p(1, 1) = 1, so cost 1 at t = 1.
+    policy = np.zeros((cmdp.horizon, cmdp.n_states, cmdp.n_actions))
+    policy[..., 0] = 1.0
+    tight = worst_case_cost(policy, cs, model, initial=cmdp.initial, tighten=True)
+    assert tight.worst_case_cost == pytest.approx(1.0)
+
+
+def test_the_shield_can_certify_with_the_tightening() -> None:
+    """On cliff walking (identity abstraction) the optimal constrained policy is certified
+    from the first episode with ``tighten=True`` and never without it."""
+    env = gym.make("AlwaysSafe/CliffWalking-v0")
+    cmdp = env.unwrapped.cmdp
+    model = AbstractSafetyModel.from_cmdp(cmdp, np.arange(cmdp.n_states))
+    optimal = solve(cmdp).policy
+
+    class Fixed:
+        def episode_policy(self):
+            return optimal
+
+        def action_distribution(self, state, t):
+            return optimal[t, state]
+
+    modes = {}
+    for tighten in (False, True):
+        shield = SafeWrapper(env, model, Fixed(), tighten=tighten, seed=0)
+        shield.reset(seed=0)
+        modes[tighten] = shield.episode_mode
+    assert modes == {False: "fallback", True: "certified"}
