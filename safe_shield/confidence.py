@@ -32,24 +32,16 @@ def _first(mask: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
-def fill_box(lower: np.ndarray, upper: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
-    """A distribution in each box: start at ``lower``, then fill successors in ``order``.
+def fill_box(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """A distribution in each box: start at ``lower``, then fill successors in index order.
 
-    ``order`` (..., S) lists successor indices in the order they receive the remaining mass
-    (default: index order). With ``order`` sorting a value vector in decreasing order this is
-    the greedy maximiser of ``p · V`` over the box (DESIGN §3).
+    (The certifier's greedy maximiser of ``p · V`` is the same fill in decreasing V order,
+    done in place inside :func:`~safe_shield.certify.robust_cost`.)
     """
     room = upper - lower
-    if order is not None:
-        room = np.take_along_axis(room, order, axis=-1)
     remaining = 1.0 - lower.sum(axis=-1, keepdims=True)
     before = np.cumsum(room, axis=-1) - room
-    extra = np.clip(remaining - before, 0.0, room)
-    if order is not None:
-        unsorted = np.empty_like(extra)
-        np.put_along_axis(unsorted, order, extra, axis=-1)
-        extra = unsorted
-    return lower + extra
+    return lower + np.clip(remaining - before, 0.0, room)
 
 
 @dataclass(frozen=True, eq=False)

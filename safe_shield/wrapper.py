@@ -199,6 +199,7 @@ class SafeWrapper(gym.Wrapper):
         self._schedule = DoublingSchedule(n_states, n_actions)
         self._planned_fallback: tuple[np.ndarray, float] | None = None
         self.counts = TransitionCounts(n_states, n_actions)
+        self._confidence: ConfidenceSet | None = None
         self.statistics = ShieldStatistics()
         self.rng = _wrapper_rng(seed)
         self._ground_costs = model.ground_costs
@@ -223,7 +224,15 @@ class SafeWrapper(gym.Wrapper):
     # -- certification -----------------------------------------------------------------
 
     def confidence_set(self) -> ConfidenceSet:
-        """Ξ from the transitions this wrapper observed (never the agent's statistics)."""
+        """Ξ from the transitions this wrapper observed (never the agent's statistics).
+
+        Cached until the next step: π_α tests many policies against the same Ξ at a reset.
+        """
+        if self._confidence is None:
+            self._confidence = self._build_confidence_set()
+        return self._confidence
+
+    def _build_confidence_set(self) -> ConfidenceSet:
         low, high = self._rewards_seen
         rewards = self.reward_range or ((low, high) if low <= high else (0.0, 1.0))
         return self.counts.confidence_set(
@@ -318,6 +327,7 @@ class SafeWrapper(gym.Wrapper):
         info["cost"] = cost
         s_next = self._flat(obs)
         self.counts.update(s, executed, float(reward), cost, s_next, bool(terminated))
+        self._confidence = None
         low, high = self._rewards_seen
         self._rewards_seen = (min(low, float(reward)), max(high, float(reward)))
         if self.provider is not None and hasattr(self.provider, "observe"):
@@ -405,6 +415,7 @@ class SafeWrapper(gym.Wrapper):
                 f"{self.counts.counts.shape}"
             )
         self.counts = counts
+        self._confidence = None
         self.statistics = ShieldStatistics(**state["statistics"])
         self.rng.bit_generator.state = state["rng"]
         self._rewards_seen = tuple(state["rewards_seen"])

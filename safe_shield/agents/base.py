@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..confidence import PRESETS, ConfidenceSet, TransitionCounts
+from ..coupling import sample
 
 __all__ = ["DoublingSchedule", "TabularAgent"]
 
@@ -130,9 +131,7 @@ class TabularAgent(ABC):
 
     def act(self, observation: int, t: int) -> int:
         """Sample an action at time step ``t``."""
-        p = self.action_distribution(observation, t)
-        return int(np.searchsorted(np.cumsum(p), self.rng.random() * p.sum(), side="right")
-                   .clip(0, self.n_actions - 1))
+        return sample(self.action_distribution(observation, t), self.rng)
 
     def observe(self, state: int, action: int, reward: float, cost: float, next_state: int,
                 terminated: bool = False) -> None:
