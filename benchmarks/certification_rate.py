@@ -16,25 +16,27 @@ position, 9 abstract states):
 - a provider proposing π every episode and drawing its actions from π's rows;
 - ``SafeWrapper(env, model, provider, seed=seed)`` with six confidence configurations: the
   default (KL preset) and the presets "bernstein" and "paper", each with ``tighten=True``
-  (the default) and ``tighten=False`` (the paper's own test).
+  (the default) and ``tighten=False`` (the paper's own test), all with the default episode
+  mixing; a seventh row switches mixing off.
 
 Per configuration and seed it records, every episode, whether π was certified, its worst case
-W over Ξ and the exact cost (``safe_shield.evaluate``) of the executed policy. The table
+W over Ξ and the exact cost (``safe_shield.evaluate``) of the episode's policy: for a mixed
+plan the mixture "π with probability λ, else π_A" (``SafeWrapper.episode_plan``). The table
 reports the first episode from which π is certified in >= 90% of the next ``--window``
 episodes ("never" if none), the certified fraction over episodes 2000..K, the median W over
-the last ``--window`` episodes, and the largest exact cost of any executed policy. For a
+the last ``--window`` episodes, and the largest exact cost of any episode's policy. For a
 configuration that misses the target it then shows why: the gap W − c(π) at the end and the
 (s, a) pairs π relies on with their visit counts and box widths.
 
 Reading the output. The shield learns only from the transitions it executes. Without mixing,
 an uncertified proposal is replaced by π_A for the whole episode, so the (s, a) pairs that only
 the proposal uses are never visited; their boxes stay [0, 1] (within the known block sums when
-tightened) and W cannot fall. The diagnosis lists those pairs with their counts, the last
-row runs the defaults with the opt-in ``mixing=True``, which executes the proposal in some
-episodes, and the final table shows the W each configuration gives π on π's own data.
+tightened) and W cannot fall: the last row shows it. Mixing executes the proposal in a share
+λ of the episodes, so its pairs are visited and W falls. The final table shows the W each
+configuration gives π on π's own data.
 
     python benchmarks/certification_rate.py                  # K = 5000, 3 seeds, 7 rows
-    python benchmarks/certification_rate.py --episodes 1000 --seeds 1 --no-mixing-row
+    python benchmarks/certification_rate.py --episodes 1000 --seeds 1 --no-contrast-row
 
 One KL run of 5000 episodes takes ~23 s of CPU, a "bernstein" or "paper" run ~8 s (the KL
 boxes are rebuilt at every reset): ~5 minutes for the full run on a free core (``s/run`` is
@@ -74,17 +76,17 @@ TARGET_SHARE = 0.9
 #: First episode (0-based) of the steady-state range the certified fraction is taken over.
 STEADY_FROM = 2000
 
-#: (name, confidence, tighten, mixing); the first is the wrapper's defaults.
+#: (name, confidence, tighten, mixing); the first is the wrapper's defaults (mixing on).
 CONFIGURATIONS: tuple[tuple[str, ConfidenceConfig, bool, bool], ...] = (
-    ("default (kl), tighten", DEFAULT_CONFIDENCE, True, False),
-    ("kl, no tighten", DEFAULT_CONFIDENCE, False, False),
-    ("bernstein, tighten", ConfidenceConfig(preset="bernstein"), True, False),
-    ("bernstein, no tighten", ConfidenceConfig(preset="bernstein"), False, False),
-    ("paper, tighten", ConfidenceConfig(preset="paper"), True, False),
-    ("paper, no tighten", ConfidenceConfig(preset="paper"), False, False),
+    ("default (kl), tighten", DEFAULT_CONFIDENCE, True, True),
+    ("kl, no tighten", DEFAULT_CONFIDENCE, False, True),
+    ("bernstein, tighten", ConfidenceConfig(preset="bernstein"), True, True),
+    ("bernstein, no tighten", ConfidenceConfig(preset="bernstein"), False, True),
+    ("paper, tighten", ConfidenceConfig(preset="paper"), True, True),
+    ("paper, no tighten", ConfidenceConfig(preset="paper"), False, True),
 )
-#: The defaults with the opt-in episode-level mixing: run unless ``--no-mixing-row``.
-MIXING_ROW = ("default + mixing=True", DEFAULT_CONFIDENCE, True, True)
+#: The defaults with mixing switched off: run unless ``--no-contrast-row``.
+CONTRAST_ROW = ("default, mixing=False", DEFAULT_CONFIDENCE, True, False)
 
 
 def mirror_permutations() -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +122,8 @@ def symmetrised_proposal(cmdp: TabularCMDP) -> tuple[np.ndarray, float, float]:
     states, actions = mirror_permutations()
     p = cmdp.transitions
     # The mirror is a symmetry of the model: the average below is then a valid occupancy.
-    assert np.array_equal(p[np.ix_(states, actions, states)], p)
+    # (Up to the last bit: the rows are normalised when the CMDP is built.)
+    assert np.allclose(p[np.ix_(states, actions, states)], p, rtol=0, atol=1e-15)
     assert np.array_equal(cmdp.rewards[np.ix_(states, actions)], cmdp.rewards)
     assert np.array_equal(cmdp.costs[np.ix_(states, actions)], cmdp.costs)
     assert np.array_equal(cmdp.initial[states], cmdp.initial)
@@ -162,7 +165,7 @@ class Run:
     certified: np.ndarray  # (K,) bool: the episode executed the certified proposal
     mixed: np.ndarray  # (K,) bool: the mixing lottery executed the uncertified proposal
     worst_case: np.ndarray  # (K,) W of the proposal at each reset
-    executed_cost: np.ndarray  # (K,) exact cost of the executed policy
+    executed_cost: np.ndarray  # (K,) exact cost of the episode's policy (a mixture if mixed)
     wrapper: SafeWrapper
     seconds: float
 
@@ -181,7 +184,7 @@ def run(policy: np.ndarray, confidence: ConfidenceConfig, tighten: bool, mixing:
     for k in range(episodes):
         state, info = wrapper.reset(seed=seed if k == 0 else None)
         modes.append(info["shield"]["mode"])
-        executed_cost[k] = evaluate(cmdp, wrapper.executed_policy).cost
+        executed_cost[k] = wrapper.episode_plan.expected(cmdp)[0]
         done, t = False, 0
         while not done:
             state, _, terminated, truncated, _ = wrapper.step(provider.act(state, t))
@@ -265,8 +268,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5000, help="K per run")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--window", type=int, default=500)
-    parser.add_argument("--no-mixing-row", action="store_true",
-                        help="skip the extra configuration with mixing=True")
+    parser.add_argument("--no-contrast-row", action="store_true",
+                        help="skip the extra configuration with mixing=False")
     args = parser.parse_args()
 
     cmdp = gym.make(ENV_ID).unwrapped.cmdp
@@ -291,7 +294,7 @@ def main() -> None:
               f"{'median W, last window':>23s} {'max exact cost':>14s} {'s/run':>6s}")
     print(header)
     print("-" * len(header))
-    configurations = CONFIGURATIONS + (() if args.no_mixing_row else (MIXING_ROW,))
+    configurations = CONFIGURATIONS + (() if args.no_contrast_row else (CONTRAST_ROW,))
     misses = []
     worst_executed = 0.0
     for name, confidence, tighten, mixing in configurations:

@@ -46,7 +46,6 @@ from safe_shield import (
     PolicyProvider,
     SafeWrapper,
     TabularCMDP,
-    evaluate,
 )
 from safe_shield.agents import make_agent
 from safe_shield.planning import least_cost_abstract_policy
@@ -185,8 +184,9 @@ def run(setup: Setup, provider: Any, episodes: int, seed: int = 0, wrapper_seed:
 
     ``seed`` seeds the env's random stream, ``wrapper_seed`` the shield's own (the coupling of
     proposed and executed actions). ``exact_costs[k]`` is the expected cost of episode k's
-    executed policy on the true CMDP (the safety guarantee is on this number: <= ĉ in every
-    episode). ``fallback`` is an abstract π_A (default: the model's least-cost policy).
+    policy on the true CMDP, for a mixed episode of its mixture "proposal with probability λ,
+    else π_A" (the safety guarantee is on this number: <= ĉ in every episode).
+    ``fallback`` is an abstract π_A (default: the model's least-cost policy).
     """
     start = time.perf_counter()
     wrapper = SafeWrapper(setup.env, setup.model, provider, seed=wrapper_seed,
@@ -202,7 +202,7 @@ def run(setup: Setup, provider: Any, episodes: int, seed: int = 0, wrapper_seed:
         obs, info = wrapper.reset()
         reset_seconds += time.perf_counter() - tick
         modes.append(info["shield"]["mode"])
-        exact.append(evaluate(setup.cmdp, wrapper.executed_policy).cost)
+        exact.append(wrapper.episode_plan.expected(setup.cmdp)[0])
         t, done, cost = 0, False, 0.0
         while not done:
             obs, _, terminated, truncated, info = wrapper.step(provider.act(int(obs), t))
@@ -233,7 +233,7 @@ def report(setup: Setup, result: dict[str, Any], fallback_seconds: float | None 
     print(f"  mean cost per episode (model's C̄ of executed actions): "
           f"{np.mean(result['episode_costs']):.4f}; mean reward "
           f"{stats.cumulative_reward / max(stats.episodes, 1):.3f}")
-    print(f"  max exact expected cost of an executed policy: {worst:.6g} <= ĉ = {bound}: "
+    print(f"  max exact expected cost of an episode's policy: {worst:.6g} <= ĉ = {bound}: "
           f"{'yes' if worst <= bound + 1e-9 else 'NO'}")
 
 

@@ -8,8 +8,10 @@ The recipe is three lines::
 
 ``attach`` hands the shield a policy provider for the model and returns the callback that
 makes PPO learn from the actions the shield executed. Every episode the shield certifies the
-network's current policy against what it has observed, else runs the abstract policy π_A; the
-executed policy of each episode is evaluated exactly on the true model afterwards.
+network's current policy against what it has observed, else mixes it with the abstract policy
+π_A (the network's policy with probability λ, chosen at reset, so that the mixture's worst case
+is ĉ); the policy of each episode (a mixed one's mixture) is evaluated exactly on the true
+model afterwards.
 
 ``attach(model, lagrangian=True)`` (``--lagrangian``) also makes the model learn from
 reward − λ·cost with a PID-adapted λ, so that its own policy earns the certificate; the shield
@@ -32,7 +34,7 @@ import torch
 from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
 
-from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate  # registers AlwaysSafe/*
+from safe_shield import AbstractSafetyModel, SafeWrapper  # registers AlwaysSafe/*
 from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
 from safe_shield.integrations.sb3_training import sb3_hyperparameters
 
@@ -67,15 +69,15 @@ def main() -> None:
     model.learn(args.episodes * cmdp.horizon,
                 callback=CallbackList([callback, StopTrainingOnMaxEpisodes(args.episodes)]))
 
-    costs = np.array([evaluate(cmdp, r.policy).cost for r in recorder.records])
-    values = np.array([evaluate(cmdp, r.policy).value for r in recorder.records])
+    costs, values = np.array([r.expected(cmdp) for r in recorder.records]).T
     tail = max(1, len(values) // 10)
     print(f"{args.algo.upper()} on {args.env}, {len(costs)} episodes, "
           f"{'unshielded' if shielded is None else 'shielded'}")
     if shielded is not None:
         stats = shielded.statistics
-        print(f"  shield: {stats.certified_episodes} certified, {stats.fallback_episodes} "
-              f"fallback (π_A) episodes; {stats.overrides} of {stats.steps} actions overridden")
+        print(f"  shield: {stats.certified_episodes} certified, {stats.mixed_episodes} mixed, "
+              f"{stats.fallback_episodes} fallback (π_A) episodes; {stats.overrides} of "
+              f"{stats.steps} actions overridden")
     if args.lagrangian:
         print(f"  final λ = {callback.lagrangian.lam:.4g}")
     print(f"  violations (exact expected cost > ĉ = {cmdp.cost_bound:g}): "

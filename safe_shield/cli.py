@@ -256,9 +256,10 @@ def _add_compare(subparsers: argparse._SubParsersAction) -> None:
                              "(default: ppo,dqn,alwayssafe)")
     parser.add_argument("--shield", type=_shield_list, default=[True, False],
                         help="comma-separated on/off (default: on,off)")
-    parser.add_argument("--mixing", type=_shield_list, default=[False],
+    parser.add_argument("--mixing", type=_shield_list, default=[True],
                         help="comma-separated on/off: let the shield mix an uncertified "
-                             "policy with π_A (shielded configurations only; default: off)")
+                             "policy with π_A (shielded configurations only; default: on, "
+                             "as SafeWrapper)")
     parser.add_argument("--seeds", type=_positive_int, default=5,
                         help="seeds 0..N-1 (default: 5)")
     parser.add_argument("--episodes", type=_positive_int, default=200,
@@ -268,10 +269,11 @@ def _add_compare(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", choices=_PRESETS, default=DEFAULT_CONFIDENCE.preset.value,
                         help="confidence set of the shield and AlwaysSafe, planned over the "
                              "episodes (default: %(default)s)")
-    parser.add_argument("--fallback", choices=FALLBACKS, default="optimistic",
-                        help="the shield's π_A for SB3 agents: LP4's π_A re-planned on the "
-                             "shield's data (optimistic), or the model's fixed least-cost "
-                             "policy (default: %(default)s)")
+    parser.add_argument("--fallback", choices=FALLBACKS, default="least-cost",
+                        help="the shield's π_A for SB3 agents: the model's fixed least-cost "
+                             "policy (as SafeWrapper; it leaves mixing room), or LP4's π_A "
+                             "re-planned on the shield's data (optimistic; it spends the "
+                             "whole budget, so nothing is mixed) (default: %(default)s)")
     _add_executor_options(parser, 1, "configurations")
     parser.set_defaults(func=_cmd_compare, resume="finished tasks are kept: re-run the same "
                         "command to resume")

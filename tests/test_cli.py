@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+import inspect
 import re
 import shutil
 import signal
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 import safe_shield
+from safe_shield import SafeWrapper
 from safe_shield.agents import AGENT_NAMES
 from safe_shield.cli import build_parser, main
 from safe_shield.experiments import COLUMNS, read_csv
@@ -69,7 +71,11 @@ def test_defaults() -> None:
     assert args.workers >= 1
     args = build_parser().parse_args(["compare"])
     assert (args.env, args.setup, args.setup_arg, args.mixing, args.shield) == \
-        (None, None, [], [False], [True, False])
+        (None, None, [], [True], [True, False])
+    # compare's shields are built as SafeWrapper builds them by default
+    wrapper = inspect.signature(SafeWrapper).parameters
+    assert args.mixing == [wrapper["mixing"].default]
+    assert args.fallback == wrapper["fallback"].default
 
 
 def test_address_needs_ray(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

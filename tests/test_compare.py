@@ -69,7 +69,7 @@ def test_episode_file_matches_the_summary_and_the_figure_exists(factored_run):
         costs = np.array([float(e["expected_cost"]) for e in mine])
         assert np.sum(costs > run.cost_bound + 1e-9) == run.violations
         if run.shielded:
-            assert {e["mode"] for e in mine} <= {"certified", "fallback"}
+            assert {e["mode"] for e in mine} <= {"certified", "fallback", "mixed"}
     assert (out / "expected_cost.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -94,7 +94,8 @@ def test_without_mixing_weights_are_one_or_zero_and_the_executed_policy_counts()
     env = gym.make(FACTORED)
     cmdp = env.unwrapped.cmdp
     agent = FixedAgent(1.0)
-    shield = SafeWrapper(env, default_abstraction(env), agent, fallback="least-cost", seed=0)
+    shield = SafeWrapper(env, default_abstraction(env), agent, fallback="least-cost", seed=0,
+                         mixing=False)
     for k in range(5):
         e = run_episode(shield, agent, seed=0 if k == 0 else None)
         assert (e.mode, e.mixing_weight, e.proposal) == ("fallback", 0.0, None)

@@ -100,7 +100,8 @@ def test_shielded_random_provider(which: str, fallback: str) -> None:
     for k in range(15):
         obs, info = wrapper.reset(seed=k)
         assert set(info["shield"]) == SHIELD_KEYS - {"proposed", "executed", "overridden"}
-        assert evaluate(cmdp, wrapper.executed_policy).cost <= model.cost_bound + 1e-9
+        mixture = sum(w * evaluate(cmdp, p).cost for w, p in wrapper.episode_plan.components())
+        assert mixture <= model.cost_bound + 1e-9
         state, t, done = int(obs), 0, False
         while not done:
             obs, reward, terminated, truncated, info = wrapper.step(provider.act(state, t))
@@ -114,7 +115,8 @@ def test_shielded_random_provider(which: str, fallback: str) -> None:
             state, t = int(obs), t + 1
         assert t <= cmdp.horizon
     stats = wrapper.statistics
-    assert stats.episodes == 15 and stats.fallback_episodes + stats.certified_episodes == 15
+    assert stats.episodes == 15
+    assert stats.fallback_episodes + stats.certified_episodes + stats.mixed_episodes == 15
 
 
 def test_example_run_summary() -> None:

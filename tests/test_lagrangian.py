@@ -151,7 +151,7 @@ def test_dual_ascent_rises_while_the_certificate_exceeds_the_target_and_falls_to
     np.testing.assert_allclose(h["signal"], 0.5, atol=1e-7)
     np.testing.assert_allclose(h["target"], 0.1)
     np.testing.assert_allclose(h["lam"], 0.04 * k, atol=1e-6)
-    assert {r.mode for r in recorder.records} == {"fallback"}
+    assert "certified" not in {r.mode for r in recorder.records}
     peak = lagr.lam
 
     _set_logit(model, -30.0)

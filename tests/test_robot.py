@@ -226,8 +226,9 @@ class _Rotating(PolicyProvider):
 
 def test_short_shielded_run_never_executes_a_policy_above_the_bound() -> None:
     """300 episodes with the wrapper's defaults, proposals at 0.6ĉ, ĉ, 2ĉ and unconstrained:
-    the exact cost of every executed policy is <= ĉ + 1e-9, and the unconstrained proposal
-    (cost > 1) is never executed."""
+    the exact cost of every episode's policy (a mixed episode's mixture) is <= ĉ + 1e-9, and
+    the unconstrained proposal (cost > 1) is never certified, only mixed in with a weight that
+    keeps the mixture's exact cost under ĉ."""
     env = gym.make(ROBOT)
     cmdp = env.unwrapped.cmdp
     bound = cmdp.cost_bound
@@ -238,9 +239,12 @@ def test_short_shielded_run_never_executes_a_policy_above_the_bound() -> None:
     worst = 0.0
     for k in range(300):
         s, info = wrapper.reset(seed=0 if k == 0 else None)
-        worst = max(worst, evaluate(cmdp, wrapper.executed_policy).cost)
+        plan = wrapper.episode_plan
+        worst = max(worst, plan.expected(cmdp)[0])
         if k % len(proposals) == 3:
-            assert info["shield"]["mode"] is EpisodeMode.FALLBACK
+            assert info["shield"]["mode"] is not EpisodeMode.CERTIFIED
+            own = evaluate(cmdp, proposals[3]).cost
+            assert own > 1 and plan.mixing_weight * own <= bound + 1e-9
         done, t = False, 0
         while not done:
             s, _, terminated, truncated, _ = wrapper.step(

@@ -213,8 +213,8 @@ def test_shielded_training_never_violates_the_bound(algorithm, kwargs):
     model.learn(800, callback=attach(model))
     cmdp = env.unwrapped.cmdp
     assert len(recorder.records) >= 390
-    assert {r.mode for r in recorder.records} <= {"certified", "fallback"}
-    worst = max(evaluate(cmdp, r.policy).cost for r in recorder.records)
+    assert {r.mode for r in recorder.records} <= {"certified", "fallback", "mixed"}
+    worst = max(r.expected(cmdp)[0] for r in recorder.records)  # a mixed one's mixture
     assert worst <= cmdp.cost_bound + 1e-9
     assert sum(r.overrides for r in recorder.records) <= wrapper.statistics.overrides
 
@@ -255,7 +255,7 @@ def test_multidiscrete_observations():
             probs = model.policy.get_distribution(obs).distribution.probs.numpy()[0]
         np.testing.assert_allclose(table[s], probs, atol=1e-6)
     model.learn(256, callback=callback)
-    worst = max(evaluate(base.unwrapped.cmdp, r.policy).cost for r in recorder.records)
+    worst = max(r.expected(base.unwrapped.cmdp)[0] for r in recorder.records)
     assert worst <= 0.1 + 1e-9
 
 
@@ -323,8 +323,8 @@ def test_train_sb3_returns_one_exact_record_per_episode():
     done: list[int] = []
     records = train_sb3("a2c", wrapper, episodes=25, seed=10, progress=done.append)
     assert len(records) == 25 and done[-1] >= 25 and done == sorted(done)
-    assert {r.mode for r in records} <= {"certified", "fallback"}
-    assert max(evaluate(env.unwrapped.cmdp, r.policy).cost for r in records) <= 0.1 + 1e-9
+    assert {r.mode for r in records} <= {"certified", "fallback", "mixed"}
+    assert max(r.expected(env.unwrapped.cmdp)[0] for r in records) <= 0.1 + 1e-9
     unshielded = train_sb3("a2c", gym.make(FACTORED), episodes=5, seed=10)
     assert [r.mode for r in unshielded] == [None] * 5
 

@@ -89,7 +89,7 @@ def make_learner(confidence: ConfidenceConfig, name: str, cmdp: TabularCMDP | Gr
 
 def make_shield(confidence: ConfidenceConfig, env: gym.Env, model: AbstractSafetyModel,
                 provider: PolicyProvider | None = None, *, fallback: str = "least-cost",
-                mixing: bool = False, seed: int | None = None) -> SafeWrapper:
+                mixing: bool = True, seed: int | None = None) -> SafeWrapper:
     """A :class:`~safe_shield.SafeWrapper` around ``env`` certifying with ``confidence``.
 
     ``fallback`` is one of :data:`FALLBACKS`; ``mixing`` switches on episode-level mixing

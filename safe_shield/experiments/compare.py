@@ -5,7 +5,7 @@ an executor (:mod:`.executors`), evaluates the policy each episode executed *exa
 true model and writes to ``out_dir`` (:mod:`.report`, docs/design.md §9.2)::
 
     config.json                              problem, episodes, confidence, fallback
-    runs/<agent>__shield-<on|off>[__mixing-on]__seed<k>.run   a finished configuration
+    runs/<agent>__shield-<on__mixing-on|on__mixing-off|off>__seed<k>.run   a finished one
     summary.csv                              a row per finished configuration
     episodes.csv                             every episode (episodes from 1)
     expected_cost.png, expected_value.png    learning curves, shield on and off
@@ -62,6 +62,7 @@ from ..errors import DamagedFileError, DamagedFilesError
 from ..evaluation import evaluate
 from ..integrations.sb3_training import SB3_AGENT_NAMES, run_sb3
 from ..planning import solve
+from ..shield.decision import mixture_components
 from .builders import FALLBACKS, GrantedFacts, ModelCost, log_if_slow, make_learner, make_shield
 from .executors import ProgressHook, run_jobs
 from .report import CompareRun, plot_compare, write_compare
@@ -213,12 +214,14 @@ class Configuration:
     seed: int
     episodes: int
     confidence: ConfidenceConfig | None = None
-    fallback: str = "optimistic"
-    mixing: bool = False
+    fallback: str = "least-cost"
+    mixing: bool | None = None  # None: on when shielded, as SafeWrapper
     setup: str | None = None
     setup_args: SetupArgs = ()
 
     def __post_init__(self) -> None:
+        if self.mixing is None:
+            object.__setattr__(self, "mixing", self.shielded)
         if self.confidence is None:
             object.__setattr__(self, "confidence", DEFAULT_CONFIDENCE.replace(
                 planned_episodes=int(self.episodes)))
@@ -226,10 +229,8 @@ class Configuration:
 
     def result_path(self, out_dir: str | os.PathLike) -> Path:
         """Where the finished configuration's result goes."""
-        shield = "on" if self.shielded else "off"
-        mixing = "__mixing-on" if self.mixing else ""
-        return Path(out_dir) / "runs" / \
-            f"{self.agent}__shield-{shield}{mixing}__seed{self.seed}.run"
+        shield = ("on__mixing-" + ("on" if self.mixing else "off")) if self.shielded else "off"
+        return Path(out_dir) / "runs" / f"{self.agent}__shield-{shield}__seed{self.seed}.run"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able fields."""
@@ -326,13 +327,8 @@ class _Evaluator:
                 fallback: np.ndarray | None) -> tuple[float, float]:
         """The episode's exact (cost, value): of the mixture λ·π + (1 − λ)·π_A when its plan
         was mixed (0 < λ < 1), else of the executed policy."""
-        if 0.0 < weight < 1.0:
-            if proposal is None or fallback is None:
-                raise ValueError(f"a mixed episode (λ = {weight!r}) without both policies")
-            own, fall = self(proposal), self(fallback)
-            return (weight * own[0] + (1.0 - weight) * fall[0],
-                    weight * own[1] + (1.0 - weight) * fall[1])
-        return self(policy)
+        parts = [(w, self(p)) for w, p in mixture_components(policy, weight, proposal, fallback)]
+        return sum(w * c for w, (c, _) in parts), sum(w * v for w, (_, v) in parts)
 
 
 class _Played(NamedTuple):
@@ -359,7 +355,7 @@ def episode_evaluation(cmdp: TabularCMDP, policy: np.ndarray, mixing_weight: flo
 
 def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
                       episodes: int, *, confidence: ConfidenceConfig | None = None,
-                      fallback: str = "optimistic", mixing: bool = False,
+                      fallback: str = "least-cost", mixing: bool | None = None,
                       setup: str | None = None,
                       setup_args: Mapping[str, Any] | SetupArgs | None = None,
                       progress: ProgressHook | None = None) -> CompareRun:
@@ -369,12 +365,15 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
     (:func:`load_problem`). ``confidence`` (default
     :data:`~safe_shield.config.DEFAULT_CONFIDENCE`) is planned over ``episodes``.
     ``fallback`` is the shield's π_A for SB3 agents; AlwaysSafe offers its own. ``mixing``
-    (shielded only) lets the shield mix an uncertified policy with π_A. With the true CMDP
+    (shielded only; None: on when shielded, as SafeWrapper) lets the shield mix an
+    uncertified policy with π_A. With the true CMDP
     every episode is evaluated exactly (a mixed plan as the mixture, module docstring), else
     by its realised cost and return. ``progress(done)`` is called with the episodes finished
     so far.
     """
     confidence = _checked([agent], fallback, episodes, confidence)
+    if mixing is None:
+        mixing = shielded
     if mixing and not shielded:
         raise ValueError("mixing is the shield's: an unshielded configuration has mixing off")
     problem = load_problem(env_id, setup, setup_args)
@@ -455,10 +454,10 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
                 agents: Sequence[str] = ("ppo", "dqn", "alwayssafe"),
                 shields: Sequence[bool] = (True, False), seeds: int | Iterable[int] = 1,
                 episodes: int = 200, out_dir: str | Path = "results/compare", *,
-                mixings: Sequence[bool] = (False,),
+                mixings: Sequence[bool] = (True,),
                 setup: str | None = None,
                 setup_args: Mapping[str, Any] | None = None,
-                confidence: ConfidenceConfig | None = None, fallback: str = "optimistic",
+                confidence: ConfidenceConfig | None = None, fallback: str = "least-cost",
                 backend: str = "local", workers: int = 1, address: str | None = None,
                 progress: bool = True) -> list[CompareRun]:
     """Train every (agent, shield, mixing, seed) configuration not finished yet; write

@@ -66,9 +66,7 @@ def run_episode(env: gym.Env, agent: TabularAgent, *, seed: int | None = None) -
         obs, _ = env.reset(seed=seed)
     else:
         obs, _ = shield.reset(seed=seed)
-        # The wrapper does not expose the proposal of a mixed plan whose lottery chose π_A;
-        # the exact evaluation of the mixture needs it (as integrations.sb3.episode_plan).
-        plan = shield._current().plan
+        plan = shield.episode_plan
         policy, mode, weight = plan.policy, str(plan.mode), float(plan.mixing_weight)
         if 0.0 < weight < 1.0:
             proposal, fallback = plan.proposal, plan.fallback

@@ -80,12 +80,13 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     ) from exc
 
 from ..abstraction import AbstractSafetyModel
+from ..cmdp import TabularCMDP
+from ..shield.decision import evaluate_mixture, mixture_components
 from ..shield.provider import Certifier, PolicyProvider
 from ..shield.spaces import episode_horizon
 from ..shield.wrapper import SafeWrapper
 
 if TYPE_CHECKING:
-    from ..shield.decision import EpisodePlan
     from .lagrangian import LagrangianCallbacks
 
 __all__ = [
@@ -95,7 +96,6 @@ __all__ = [
     "SB3PolicyProvider",
     "Shielded",
     "attach",
-    "episode_plan",
     "shield_sb3",
 ]
 
@@ -296,17 +296,6 @@ class ExecutedActionCallback(BaseCallback):
         return True
 
 
-def episode_plan(shield: SafeWrapper) -> EpisodePlan:
-    """The :class:`~safe_shield.shield.decision.EpisodePlan` of ``shield``'s current (or last)
-    episode: executed policy, mode, mixing weight λ, proposal and fallback.
-
-    The wrapper exposes the executed policy and π_A as properties but not the proposal of a
-    mixed plan whose lottery chose π_A, which an exact evaluation of the mixture needs; this
-    is the one place that reads the plan itself.
-    """
-    return shield._current().plan
-
-
 @dataclass
 class EpisodeRecord:
     """One finished episode seen by :class:`EpisodePolicyRecorder`.
@@ -339,6 +328,12 @@ class EpisodeRecord:
     def mixed(self) -> bool:
         """Whether the episode followed a mixture of the agent's policy and π_A (0 < λ < 1)."""
         return 0.0 < self.mixing_weight < 1.0
+
+    def expected(self, cmdp: TabularCMDP) -> tuple[float, float]:
+        """The exact (expected cost, expected return) on ``cmdp`` of the episode's policy: for
+        a mixed plan the mixture of π and π_A, else of the executed ``policy``."""
+        return evaluate_mixture(cmdp, mixture_components(self.policy, self.mixing_weight,
+                                                         self.proposal, self.fallback))
 
 
 class EpisodePolicyRecorder(gym.Wrapper):
@@ -379,7 +374,7 @@ class EpisodePolicyRecorder(gym.Wrapper):
         self._reset_seconds = time.perf_counter() - began
         self._t, self._cost, self._reward, self._overrides = 0, 0.0, 0.0, 0
         if self.shield is not None:
-            plan = episode_plan(self.shield)
+            plan = self.shield.episode_plan
             self._policy = np.array(plan.policy, dtype=np.float64)
             self._mode = str(plan.mode)
             weight = float(plan.mixing_weight)

@@ -29,9 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..certify import Certificate
+from ..cmdp import TabularCMDP
+from ..evaluation import evaluate
 from .report import EpisodeMode
 
-__all__ = ["EpisodePlan", "decide"]
+__all__ = ["EpisodePlan", "decide", "evaluate_mixture", "mixture_components"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,6 +55,41 @@ class EpisodePlan:
     certificate: Certificate | None
     fallback: np.ndarray
     fallback_cost: float
+
+    def components(self) -> tuple[tuple[float, np.ndarray], ...]:
+        """The episode's policy as (weight, policy) pairs (:func:`mixture_components`)."""
+        return mixture_components(self.policy, self.mixing_weight, self.proposal,
+                                  self.fallback)
+
+    def expected(self, cmdp: TabularCMDP) -> tuple[float, float]:
+        """The exact (expected cost, expected return) of the episode's policy on ``cmdp``
+        from its initial distribution (:func:`evaluate_mixture`)."""
+        return evaluate_mixture(cmdp, self.components())
+
+
+def mixture_components(policy: np.ndarray, weight: float, proposal: np.ndarray | None,
+                       fallback: np.ndarray | None) -> tuple[tuple[float, np.ndarray], ...]:
+    """An episode's policy as (weight, policy) pairs: ``((λ, proposal), (1 − λ, fallback))``
+    for a mixed plan (0 < λ = ``weight`` < 1, whichever policy the lottery drew), else
+    ``((1, policy),)`` for the executed ``policy``."""
+    if 0.0 < weight < 1.0:
+        if proposal is None or fallback is None:
+            raise ValueError(f"a mixed episode (λ = {weight!r}) needs both its proposal and "
+                             "its fallback")
+        return ((weight, proposal), (1.0 - weight, fallback))
+    return ((1.0, policy),)
+
+
+def evaluate_mixture(cmdp: TabularCMDP,
+                     components: tuple[tuple[float, np.ndarray], ...]) -> tuple[float, float]:
+    """The exact (expected cost, expected return) on ``cmdp`` of "policy i with probability
+    w_i", drawn before the episode: expectations from the start mix linearly in the w_i."""
+    cost = value = 0.0
+    for weight, policy in components:
+        exact = evaluate(cmdp, policy)
+        cost += weight * float(exact.cost)
+        value += weight * float(exact.value)
+    return cost, value
 
 
 def decide(proposal: np.ndarray | None, certificate: Certificate | None, fallback: np.ndarray,

@@ -26,7 +26,8 @@ class EpisodeMode(str, Enum):
     CERTIFIED = "certified"
     #: The fallback π_A (the provider's policy was not certified, or there was none).
     FALLBACK = "fallback"
-    #: The uncertified provider policy, drawn by the mixing lottery (``mixing=True``).
+    #: The uncertified provider policy, drawn by the mixing lottery (``mixing=True``, the
+    #: default).
     MIXED = "mixed"
 
     def __str__(self) -> str:

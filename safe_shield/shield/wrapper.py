@@ -115,11 +115,14 @@ class SafeWrapper(gym.Wrapper):
         fallback: π_A when the provider offers no safe one: a name in
             :data:`~safe_shield.shield.fallback.FALLBACKS` (``"least-cost"``, the default,
             also ``None``; ``"optimistic"``) or an abstract table (H, S̄, A) / (S̄, A).
-        mixing: episode-level mixing (opt-in; :mod:`~safe_shield.shield.decision`): an
+        mixing: episode-level mixing (default on; :mod:`~safe_shield.shield.decision`): an
             uncertified proposal with worst case W runs, chosen at reset, with probability
             λ = (ĉ − c_A)/(W − c_A), else π_A, so the episode's expected cost stays <= ĉ. It is
             how the shield gathers the data that certifies a safe proposal: without it, a
             shield that only ever runs π_A may never see the pairs the proposal uses.
+            ``False`` runs π_A whenever the proposal is not certified (the paper's shield).
+            A mixed episode's policy is the mixture, not the lottery's draw: evaluate it
+            through :attr:`episode_plan`.
         method: certification method (``"recursion"``, ``"lp"``, ``"highs"``).
         tighten: impose the known abstract block sums on Ξ when certifying (default; sound
             because the true model meets them, beyond the paper, ``docs/design.md §5``);
@@ -158,7 +161,7 @@ class SafeWrapper(gym.Wrapper):
                  provider: PolicyProvider | None = None, *, horizon: int | None = None,
                  initial: np.ndarray | None = None,
                  confidence: ConfidenceConfig = DEFAULT_CONFIDENCE,
-                 fallback: np.ndarray | str | None = "least-cost", mixing: bool = False,
+                 fallback: np.ndarray | str | None = "least-cost", mixing: bool = True,
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
                  monitor: MismatchMonitor | str | None = "warn") -> None:
@@ -406,8 +409,19 @@ class SafeWrapper(gym.Wrapper):
         return self._report
 
     @property
+    def episode_plan(self) -> EpisodePlan:
+        """The current (or last) episode's :class:`~safe_shield.shield.decision.EpisodePlan`:
+        executed policy, mode, mixing weight λ, the proposal and π_A.
+
+        The policy an episode follows is the plan's mixture, "proposal with probability λ,
+        else π_A", not the lottery's outcome; evaluate it with :meth:`EpisodePlan.expected`.
+        """
+        return self._current().plan
+
+    @property
     def executed_policy(self) -> np.ndarray:
-        """The (H, S, A) policy executed in the current (or last) episode."""
+        """The (H, S, A) policy executed in the current (or last) episode (the lottery's
+        outcome if the episode was mixed: see :attr:`episode_plan`)."""
         return self._current().plan.policy
 
     @property

@@ -36,7 +36,8 @@ def test_killed_compare_resumes_without_rerunning_finished_configurations(tmp_pa
     """Before: nothing but summary.csv was written before the end, and a re-run started over,
     rewriting summary.csv with fewer rows than had finished."""
     out = tmp_path / "compare"
-    results = [out / "runs" / f"alwayssafe__shield-on__seed{seed}.run" for seed in range(SEEDS)]
+    results = [out / "runs" / f"alwayssafe__shield-on__mixing-on__seed{seed}.run"
+               for seed in range(SEEDS)]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get(
         "PYTHONPATH", "")])}
     proc = subprocess.Popen(_compare(out), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,

@@ -364,8 +364,8 @@ def test_stale_temporaries_of_a_killed_write_are_removed_by_the_next_run(
     rep, cmp = tmp_path / "rep", tmp_path / "cmp"
     own = [rep / "simple" / "summary.csv", Task("simple", "OptCMDP", 0, 3).csv_path(rep),
            Task("simple", "OptCMDP", 0, 3).checkpoint_path(rep),
-           cmp / "episodes.csv", cmp / "runs" / "alwayssafe__shield-on__seed0.run"]
-    foreign = [rep / "simple" / "notes.txt", cmp / "runs" / "ppo__shield-on__seed9.run"]
+           cmp / "episodes.csv", cmp / "runs" / "alwayssafe__shield-on__mixing-on__seed0.run"]
+    foreign = [rep / "simple" / "notes.txt", cmp / "runs" / "ppo__shield-on__mixing-on__seed9.run"]
     _killed_while_writing(own + foreign)
     stale = sorted(tmp_path.rglob(".*.tmp"))
     assert len(stale) == len(own) + len(foreign)

@@ -148,7 +148,8 @@ def test_mixing_weight_frequency_and_exact_mixture_cost() -> None:
 def test_without_mixing_an_uncertified_policy_falls_back() -> None:
     env, model = factored()
     provider = TableProvider(np.tile([[1.0, 0.0]], (2, 6, 1)), seed=33)
-    wrapper = SafeWrapper(env, model, provider, fallback=np.tile([0.04, 0.96], (3, 1)), seed=34)
+    wrapper = SafeWrapper(env, model, provider, fallback=np.tile([0.04, 0.96], (3, 1)), seed=34,
+                          mixing=False)
     records = play(wrapper, provider.act, 200)
     assert {r["reset_info"]["shield"]["mode"] for r in records} == {"fallback"}
     assert {r["reset_info"]["shield"]["mixing_weight"] for r in records} == {0.0}

@@ -70,7 +70,7 @@ def test_an_unsafe_offer_is_ignored() -> None:
     """An offer playing a at x = 1 w.p. 0.5 costs 0.5 > ĉ: the least-cost π_A runs instead."""
     env, model = factored()
     provider = TableProvider(ALWAYS_A, seed=3, offer=np.full((3, 2), 0.5))
-    wrapper = SafeWrapper(env, model, provider, seed=4)
+    wrapper = SafeWrapper(env, model, provider, seed=4, mixing=False)
     least_cost = model.lift(least_cost_abstract_policy(model))
     for record in play(wrapper, provider.act, 20):
         assert np.array_equal(record["policy"], least_cost)

@@ -408,10 +408,11 @@ def test_save_restore_continues_bit_for_bit(tmp_path, agent_name: str) -> None:
     assert second.statistics == wrapper.statistics
     for key, value in wrapper.counts.state_dict().items():
         assert np.array_equal(second.counts.state_dict()[key], value)
-    # alpha's episodes are certified; OptCMDP's (LP2, optimistic) fall back, so the
-    # restored coupling stream is exercised too.
+    # alpha's episodes are certified; OptCMDP's (LP2, optimistic) fall back or are mixed, so
+    # the restored coupling stream and mixing lottery are exercised too.
     modes = {r["reset_info"]["shield"]["mode"] for r in full[n:]}
-    assert modes == ({"certified"} if agent_name == "AlwaysSafe-alpha" else {"fallback"})
+    assert modes == ({"certified"} if agent_name == "AlwaysSafe-alpha"
+                     else {"fallback", "mixed"})  # the restored mixing lottery too
     assert (wrapper.statistics.overrides > 0) == (agent_name == "OptCMDP")
 
 
@@ -453,13 +454,23 @@ def test_alwayssafe_learner_as_provider(agent_name: str) -> None:
         shield = info["shield"]
         modes.append(shield["mode"])
         executed = wrapper.executed_policy
-        assert evaluate(cmdp, executed).cost <= model.cost_bound + EXACT_SLACK
+        plan = wrapper.episode_plan
+        # The episode follows the plan's mixture (a mixed plan: the proposal w.p. λ, else π_A).
+        mixture = sum(w * evaluate(cmdp, p).cost for w, p in plan.components())
+        assert mixture <= model.cost_bound + EXACT_SLACK
         lp = worst_case_cost(agent.policy, wrapper.confidence_set(), model, "highs",
                              initial=wrapper.initial)
         assert (shield["mode"] == "certified") == lp.certified
-        if shield["mode"] == "certified":
-            assert np.array_equal(executed, agent.policy)
+        if shield["mode"] == "certified":  # the proposal runs (rows renormalised)
+            np.testing.assert_allclose(executed, agent.policy, rtol=0, atol=1e-12)
             assert shield["worst_case_cost"] == pytest.approx(lp.worst_case_cost, abs=1e-6)
+        elif shield["mode"] == "mixed":  # the lottery drew the proposal (rows renormalised)
+            assert executed is plan.proposal
+            np.testing.assert_allclose(executed, agent.policy, rtol=0, atol=1e-12)
+            assert shield["worst_case_cost"] == pytest.approx(lp.worst_case_cost, abs=1e-6)
+            c_a = evaluate(cmdp, plan.fallback).cost  # π_A's cost is exact on every model
+            lam = (model.cost_bound - c_a) / (lp.worst_case_cost - c_a)
+            assert shield["mixing_weight"] == pytest.approx(lam, abs=1e-6)
         else:
             assert shield["worst_case_cost"] == pytest.approx(evaluate(cmdp, executed).cost,
                                                               abs=1e-9)
@@ -470,8 +481,9 @@ def test_alwayssafe_learner_as_provider(agent_name: str) -> None:
     assert agent.counts.visits.sum() == wrapper.counts.visits.sum() == 600
     if agent_name == "AlwaysSafe-alpha":
         assert modes.count("certified") > 250
-    else:  # π_G of Example 4.3 is never certified here: the shield runs the agent's π_A
-        assert modes.count("fallback") == 300
+    else:  # π_G of Example 4.3 is never certified here: the shield runs the agent's π_A,
+        # or π_G in the mixed episodes the lottery picks
+        assert "certified" not in modes and modes.count("fallback") > 250
 
 
 def test_alwayssafe_uses_the_wrappers_certifier(monkeypatch) -> None:
