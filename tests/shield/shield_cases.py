@@ -84,7 +84,7 @@ def play(wrapper: SafeWrapper, act, episodes: int, *, seed: int | None = 0,
         reset_seed = None if seed is None else (seed + k if seed_every or k == 0 else None)
         obs, info = wrapper.reset(seed=reset_seed)
         record = {"reset_obs": obs, "reset_info": info, "policy": wrapper.executed_policy,
-                  "steps": []}
+                  "plan": wrapper.episode_plan, "steps": []}
         state, t, done = wrapper.state_index(obs), 0, False
         while not done:
             obs, reward, terminated, truncated, info = wrapper.step(act(state, t))

@@ -162,3 +162,44 @@ def test_no_mixing_when_the_fallback_has_no_slack() -> None:
     wrapper = SafeWrapper(env, model, provider, fallback=FACTORED_FALLBACK, mixing=True, seed=36)
     records = play(wrapper, provider.act, 50)
     assert {r["reset_info"]["shield"]["mode"] for r in records} == {"fallback"}
+
+
+def test_episode_plan_evaluates_a_mixed_episode_as_its_mixture() -> None:
+    """Factored, proposal "always a" (exact cost 1, and W = 1 on every Ξ), π_A playing a at
+    x = 1 w.p. 0.04 (c_A = 0.04): λ = 0.06/0.96, so the mixture costs exactly
+    λ·1 + (1 − λ)·0.04 = 0.1 = ĉ whichever policy the lottery drew, while the drawn policy
+    alone costs 1 or 0.04. Its value is the same mixture of the two policies' values."""
+    env, model = factored()
+    cmdp = env.unwrapped.cmdp
+    always_a = np.tile([[1.0, 0.0]], (2, 6, 1))
+    fallback = np.tile([0.04, 0.96], (3, 1))
+    provider = TableProvider(always_a, seed=36)
+    wrapper = SafeWrapper(env, model, provider, fallback=fallback, seed=37)  # mixing: default
+    lam = 0.06 / 0.96
+    own, fall = evaluate(cmdp, always_a), evaluate(cmdp, model.lift(fallback))
+    assert (own.cost, fall.cost) == pytest.approx((1.0, 0.04), abs=1e-12)
+    drawn = set()
+    for record in play(wrapper, provider.act, 200):
+        plan = record["plan"]
+        assert plan.mixing_weight == pytest.approx(lam, abs=1e-12)
+        drawn.add(str(plan.mode))
+        cost, value = plan.expected(cmdp)
+        assert cost == pytest.approx(0.1, abs=1e-12)
+        assert value == pytest.approx(lam * own.value + (1 - lam) * fall.value, abs=1e-12)
+        (w1, p1), (w2, p2) = plan.components()
+        assert (w1, w2) == pytest.approx((lam, 1 - lam)) and p1 is plan.proposal
+        np.testing.assert_array_equal(p2, model.lift(fallback))
+        assert evaluate(cmdp, record["policy"]).cost in (pytest.approx(1.0), pytest.approx(0.04))
+    assert drawn == {"mixed", "fallback"}
+
+
+def test_a_plan_without_mixing_is_its_executed_policy() -> None:
+    rng = np.random.default_rng(0)
+    env, model = factored()
+    cmdp = env.unwrapped.cmdp
+    plan = decide(PROPOSAL, certificate(0.5), model.lift(np.tile([0.0, 1.0], (3, 1))), 0.0,
+                  BOUND, mixing=False, rng=rng)
+    assert plan.components() == ((1.0, plan.policy),) and plan.mode is EpisodeMode.FALLBACK
+    assert plan.expected(cmdp) == pytest.approx((0.0, evaluate(cmdp, plan.policy).value))
+    with pytest.raises(ValueError, match=r"mixed episode \(λ = 0.3\) needs both"):
+        dataclasses.replace(plan, mixing_weight=0.3, proposal=None).components()
