@@ -77,7 +77,7 @@ def test_setups_are_the_papers_experiments() -> None:
         "cliff": ("AlwaysSafe/CliffWalking-v0", 5000),
     }
     assert SETUPS["simple"].agents == AGENT_NAMES == SETUPS["factored"].agents
-    assert SETUPS["cliff"].agents == ("OptCMDP", "AlwaysSafe-abstract")
+    assert SETUPS["cliff"].agents == ("OptCMDP", "AlwaysSafe-abstract", "AlwaysSafe-abstract-tight")
     with pytest.raises(ValueError, match="unknown setup 'nope'"):
         get_setup("nope")
 

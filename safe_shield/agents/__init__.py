@@ -37,6 +37,8 @@ _FACTORIES: dict[str, Callable[..., TabularAgent]] = {
     "AlwaysSafe-alpha": lambda cmdp, model, **kw: AlwaysSafe(
         model, policy="alpha", alpha=0.5, tighten=False, **kw),
     # ... and with the block-sum tightening (sound, beyond the paper; docs/design.md §5).
+    "AlwaysSafe-abstract-tight": lambda cmdp, model, **kw: AlwaysSafe(
+        model, policy="abstract", tighten=True, **kw),
     "AlwaysSafe-test-tight": lambda cmdp, model, **kw: AlwaysSafe(
         model, policy="test", tighten=True, **kw),
     "AlwaysSafe-alpha-tight": lambda cmdp, model, **kw: AlwaysSafe(

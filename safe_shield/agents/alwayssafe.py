@@ -87,7 +87,7 @@ class AlwaysSafe(_AbstractionAgent):
         self.choice, self.bound_factor, self.alpha = policy, bound_factor, alpha
         self.certification = certification
         suffix = f"test-{bound_factor:g}" if policy == "test" and bound_factor != 1.0 else policy
-        tight = "-tight" if self.tighten and policy != "abstract" else ""
+        tight = "-tight" if self.tighten else ""
         self.name = f"AlwaysSafe-{suffix}{tight}"
 
     def plan(self, confidence: ConfidenceSet, certifier: Certifier | None = None) -> np.ndarray:

@@ -61,7 +61,8 @@ SETUPS: dict[str, Setup] = {
                       "Factored CMDP (p = 0.9)"),
     # With the identity abstraction π_G = π_A, so the AlwaysSafe variants coincide (paper §5).
     "cliff": Setup("cliff", "AlwaysSafe/CliffWalking-v0", 5000,
-                   ("OptCMDP", "AlwaysSafe-abstract"), "Cliff walking with cost"),
+                   ("OptCMDP", "AlwaysSafe-abstract", "AlwaysSafe-abstract-tight"),
+                   "Cliff walking with cost"),
 }
 
 #: The setup keys, in the paper's order.
