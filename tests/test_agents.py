@@ -9,6 +9,7 @@ import pytest
 import safe_shield as ss
 from safe_shield.agents import AGENT_NAMES, AlwaysSafe, DoublingSchedule, make_agent
 from safe_shield.config import DEFAULT_CONFIDENCE, ConfidenceConfig
+from safe_shield.experiments.rollout import run_episode
 from safe_shield.tolerances import EXACT_SLACK
 
 #: The widths of the paper's experiments (paper §5), which the behaviour tests reproduce.
@@ -139,3 +140,22 @@ def test_alpha_beats_abstract_on_factored(factored) -> None:
     p, c_hat = 0.9, cmdp.cost_bound
     assert np.mean([e.value for e in abstract[-60:]]) <= c_hat * p + (1 - c_hat) * (1 - p) + 1e-6
     assert np.mean([e.value for e in alpha[-60:]]) > c_hat * p + (1 - c_hat) * (1 - p) + 0.005
+
+
+@pytest.mark.parametrize("name", ["AlwaysSafe-abstract-tight", "AlwaysSafe-test-tight"])
+def test_tightened_agents_know_the_models_terminal_states(name: str) -> None:
+    """CliffWalking has the identity abstraction, so a tightened agent knows the dynamics; the
+    model also says the goal is absorbing (reward 0 there). Planning with that, its first
+    policy is already LP1's constrained optimum on the true CMDP (value −10, cost ĉ = 2).
+    Without the model's terminal states the unreached goal was valued at the optimistic
+    reward of a live pair (−1 per step) and the agent wandered at −15 for thousands of
+    episodes."""
+    env = gym.make("AlwaysSafe/CliffWalking-v0")
+    cmdp = env.unwrapped.cmdp
+    agent = make_agent(name, cmdp, env.unwrapped.default_abstraction(), seed=0)
+    optimum = ss.solve(cmdp)
+    for k in range(20):
+        episode = run_episode(env, agent, seed=0 if k == 0 else None)
+        exact = ss.evaluate(cmdp, episode.policy)
+        assert exact.value == pytest.approx(optimum.value, abs=1e-6)
+        assert exact.cost <= cmdp.cost_bound + 1e-9

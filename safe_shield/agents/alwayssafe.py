@@ -21,8 +21,12 @@ POLICY_CHOICES = ("abstract", "test", "alpha")
 class _AbstractionAgent(TabularAgent):
     """A learner that plans LP4 with a known :class:`AbstractSafetyModel`.
 
-    ``tighten`` plans over Ξ intersected with the known block sums (dynamic programming);
-    otherwise the paper's LP4 (an LP).
+    ``tighten`` plans over Ξ intersected with what the model states: its block sums and its
+    terminal states, whose rows are pinned to a zero-reward self-loop as the shield pins them
+    (dynamic programming); otherwise the paper's LP4 (an LP) over the agent's Ξ as published.
+    Without the terminal states an agent that has not yet reached the goal would value it
+    at the optimistic reward of a live pair (CliffWalking's −1 per step rather than 0), and
+    with the model's dynamics known there is no other optimism left to make it go there.
     """
 
     def __init__(self, model: AbstractSafetyModel, *, tighten: bool = False, **kwargs) -> None:
@@ -30,6 +34,15 @@ class _AbstractionAgent(TabularAgent):
         model.check_bound()
         self.model, self.tighten = model, bool(tighten)
         self._abstract_table: np.ndarray | None = None
+
+    def confidence_set(self) -> ConfidenceSet:
+        """Ξ from the agent's own counts; tightened agents pin the model's terminal states."""
+        if not self.tighten:
+            return super().confidence_set()
+        return self.counts.confidence_set(self.confidence, horizon=self.horizon,
+                                          reward_range=self.reward_range,
+                                          cost_range=self.cost_range,
+                                          terminal=self.model.terminal[self.model.phi])
 
     def _plan_lp4(self, confidence: ConfidenceSet) -> PlannedPolicies:
         """LP4 over ``confidence``; its π_A becomes the fallback offered to a shield."""
