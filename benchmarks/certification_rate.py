@@ -2,7 +2,8 @@
 
 The promise measured: with the wrapper's defaults, a fixed proposal whose exact expected cost
 is at most 0.6ĉ is certified in at least 90% of the episodes once a few thousand episodes
-have been seen, and no executed policy ever costs more than ĉ (exactly, on the true model).
+have been seen, and no episode's policy (a mixed episode's mixture) ever costs more than ĉ
+(exactly, on the true model).
 
 Setup, on ``AlwaysSafe/SlipperyRobot-v0`` (H = 10, ĉ = 0.1, the default abstraction: the
 position, 9 abstract states):
@@ -315,8 +316,9 @@ def main() -> None:
               f"{np.mean([r.seconds for r in runs]):6.1f}", flush=True)
         if not (all(x >= TARGET_SHARE for x in shares) and None not in firsts):
             misses.append((name, tighten, runs[0]))
-    print(f"\nlargest exact cost of any executed policy: {worst_executed:.6f} "
-          f"(bound {bound}; {'ok' if worst_executed <= bound + EXACT_SLACK else 'VIOLATED'})")
+    print(f"\nlargest exact cost of any episode's policy (a mixed one's mixture): "
+          f"{worst_executed:.6f} (bound {bound}; "
+          f"{'ok' if worst_executed <= bound + EXACT_SLACK else 'VIOLATED'})")
     for name, tighten, first_run in misses:
         print(f"\n{name}: below the target; seed 0:")
         print(diagnose(first_run, policy, cmdp, cost, tighten))
