@@ -20,7 +20,6 @@ import gymnasium as gym
 import numpy as np
 
 from .._io import read_sealed_pickle, write_sealed_pickle
-from .._validation import as_array, check_distributions, normalised
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
 from ..confidence import ConfidenceSet, TransitionCounts
@@ -35,7 +34,8 @@ from ..errors import (
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor, ModelMismatchWarning
 from ..policy import as_time_dependent
-from ..tolerances import EXACT_SLACK, PROBABILITY_ATOL
+from ..tolerances import EXACT_SLACK
+from .boundary import checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodePlan, decide
 from .fallback import FALLBACKS, ProviderOffer, make_fallback
@@ -69,33 +69,6 @@ def _confidence_set(counts: TransitionCounts, config: ConfidenceConfig, *, horiz
     """
     return counts.confidence_set(config, horizon=horizon, reward_range=reward_range,
                                  cost_range=cost_range, terminal=terminal)
-
-
-def _real(value: Any) -> float | None:
-    """``value`` as a float if it is a real number (not a bool or a string), else None."""
-    arr = np.asarray(value) if isinstance(value, (np.ndarray, np.generic)) else None
-    if arr is not None:
-        return float(arr) if arr.shape == () and arr.dtype.kind in "iuf" else None
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return None
-    return float(value)
-
-
-def _flag(value: Any) -> bool | None:
-    """``value`` as a bool if it is one (Python, numpy, or a 0/1 integer), else None."""
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)) and value in (0, 1):
-        return bool(value)
-    return None
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, np.ndarray):
-        return str(value)
-    if isinstance(value, np.generic):
-        return repr(value.item())
-    return repr(value)
 
 
 class SafeWrapper(gym.Wrapper):
@@ -181,7 +154,7 @@ class SafeWrapper(gym.Wrapper):
             raise TypeError(f"`confidence` must be a ConfidenceConfig, got {confidence!r}")
         self.model, self.confidence = model, confidence
         self._ground_costs = model.ground_costs
-        self.initial = None if initial is None else _check_initial(initial, model)
+        self.initial = None if initial is None else checked_initial(initial, model)
         #: The model's terminal states on the ground (φ⁻¹ of the abstract ones): the only
         #: rows of Ξ pinned to a self-loop.
         self.terminal = model.terminal[model.phi]
@@ -296,14 +269,16 @@ class SafeWrapper(gym.Wrapper):
         s, t = self._state, min(self._t, self.horizon - 1)
         # What the proposal was drawn from, in the provider's word; never guessed from the
         # episode policy (a greedy proposer would make the coupling execute something else).
-        q = None if provider is None else self._distribution(provider, s, t)
+        q = None if provider is None else checked_distribution(provider, s, t,
+                                                               self.model.n_actions)
         executed = couple(proposed, q, report.plan.policy[t, s], self.rng)
         # From here on a failure (the env's step raising, or its output refused) ends the
         # episode: the env's state is no longer the one the wrapper knows.
         self._done = True
         obs, reward, terminated, truncated, info = self.env.step(executed)
-        r, cost, s_next, ended, cut = self._checked(s, executed, obs, reward, terminated,
-                                                    truncated, info)
+        r, cost, s_next, ended, cut = checked_step(
+            self._env_name, s, executed, self._t, (obs, reward, terminated, truncated, info),
+            self.state_index, self._ground_costs, self.counts)
         if ended and not self.terminal[s_next]:
             self._warn_flag(s_next)
         # The wrapper's own records are complete before the provider's hooks run, so that a
@@ -335,59 +310,6 @@ class SafeWrapper(gym.Wrapper):
     @property
     def _env_name(self) -> str:
         return type(self.env.unwrapped).__name__
-
-    def _distribution(self, provider: PolicyProvider, state: int, t: int) -> np.ndarray | None:
-        """The provider's action distribution at (state, t), validated as strictly as the
-        episode policy (shape (A,), finite, >= 0, sums to 1 within PROBABILITY_ATOL)."""
-        q = provider.action_distribution(state, t)
-        if q is None:
-            return None
-        try:
-            q = as_array("action distribution", q, (self.model.n_actions,),
-                         error=InvalidPolicyError)
-            check_distributions("action distribution", q, error=InvalidPolicyError)
-        except InvalidPolicyError as exc:
-            raise InvalidPolicyError(
-                f"{type(provider).__name__}.action_distribution() returned an invalid "
-                f"distribution at state {state}, step {t}: {exc}") from None
-        return normalised(q)
-
-    def _checked(self, s: int, a: int, obs: Any, reward: Any, terminated: Any, truncated: Any,
-                 info: Any) -> tuple[float, float, int, bool, bool]:
-        """The env's step output as (reward, cost, next state, terminated, truncated), or an
-        :class:`InvalidTransitionError` naming the env, the state and the action."""
-
-        def refuse(what: str, value: Any, why: str) -> InvalidTransitionError:
-            return InvalidTransitionError(
-                f"{self._env_name} returned {what} {_show(value)} from state {s} under action "
-                f"{a} (episode step {self._t}): {why}; the step is not recorded and the "
-                "episode is over: call reset()")
-
-        try:
-            s_next = self.state_index(obs)
-        except ValueError:
-            raise refuse("observation", obs, f"not in {self.state_index.space}") from None
-        r = _real(reward)
-        if r is None or not np.isfinite(r):
-            raise refuse("reward", reward, "a reward must be a finite real number")
-        if not isinstance(info, dict):
-            raise refuse("info", info, "info must be a dict")
-        if "cost" in info:
-            cost = _real(info["cost"])
-            if cost is None or not np.isfinite(cost) or cost < 0:
-                raise refuse("cost", info["cost"], "a cost must be a finite real number >= 0")
-        else:  # an env without info["cost"] (gymnasium's toy text) costs what the model says
-            cost = float(self._ground_costs[s, a])
-        if not (np.isfinite(self.counts.reward_sum[s, a] + r)
-                and np.isfinite(self.counts.cost_sum[s, a] + cost)):
-            raise refuse("reward and cost", (reward, cost),
-                         "their sums over the visits of this pair overflow")
-        ended, cut = _flag(terminated), _flag(truncated)
-        if ended is None:
-            raise refuse("terminated", terminated, "flags must be booleans")
-        if cut is None:
-            raise refuse("truncated", truncated, "flags must be booleans")
-        return r, cost, s_next, ended, cut
 
     def _warn_flag(self, state: int) -> None:
         """Warn (once per state) that the env ended an episode in a state the model does not
@@ -541,25 +463,3 @@ def _array_digest(*arrays: np.ndarray | None) -> str:
         hasher.update(f"{array.dtype.str}{array.shape};".encode())
         hasher.update(array.tobytes())
     return hasher.hexdigest()
-
-
-def _check_initial(initial: Any, model: AbstractSafetyModel) -> np.ndarray:
-    """The ground start distribution, validated against the model's μ̄.
-
-    Its abstract image must be μ̄: the fallback's exact cost is computed from μ̄, and a start
-    whose image differs by δ in total variation can change an expected cost by up to
-    δ·H·max C̄, which must stay within EXACT_SLACK (``docs/design.md §7``).
-    """
-    mu = as_array("initial", initial, (model.n_states,))
-    check_distributions("initial", mu)
-    mu = normalised(mu)
-    image = np.bincount(model.phi, weights=mu, minlength=model.n_abstract)
-    gap = np.abs(image - model.initial)
-    price = 0.5 * gap.sum() * model.horizon * float(model.costs.max())
-    if gap.max() > PROBABILITY_ATOL or price > EXACT_SLACK:
-        b = int(np.argmax(gap))
-        raise InvalidModelError(
-            f"`initial` puts probability {image[b]:.6g} on abstract state {b}, but the "
-            f"model's abstract start distribution gives it {model.initial[b]:.6g}: the "
-            "ground start must map onto the model's μ̄")
-    return mu
