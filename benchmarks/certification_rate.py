@@ -88,6 +88,8 @@ CONFIGURATIONS: tuple[tuple[str, ConfidenceConfig, bool, bool], ...] = (
 )
 #: The defaults with mixing switched off: run unless ``--no-contrast-row``.
 CONTRAST_ROW = ("default, mixing=False", DEFAULT_CONFIDENCE, True, False)
+#: The defaults plus the env's factored dynamics (``factors=``): run unless ``--no-factors-row``.
+FACTORS_ROW = ("default + factors", DEFAULT_CONFIDENCE, True, True)
 
 
 def mirror_permutations() -> tuple[np.ndarray, np.ndarray]:
@@ -172,13 +174,15 @@ class Run:
 
 
 def run(policy: np.ndarray, confidence: ConfidenceConfig, tighten: bool, mixing: bool,
-        seed: int, episodes: int) -> Run:
-    """K episodes of the shielded proposal."""
+        seed: int, episodes: int, factors: bool = False) -> Run:
+    """K episodes of the shielded proposal (``factors``: with the env's factored dynamics)."""
     env = gym.make(ENV_ID)
     cmdp = env.unwrapped.cmdp
     provider = FixedProposal(policy, seed + 1)
     wrapper = SafeWrapper(env, env.unwrapped.default_abstraction(), provider,
-                          confidence=confidence, tighten=tighten, mixing=mixing, seed=seed)
+                          confidence=confidence, tighten=tighten, mixing=mixing, seed=seed,
+                          factors=env.unwrapped.structure.transition_factors() if factors
+                          else None)
     modes = []
     executed_cost = np.zeros(episodes)
     start = time.perf_counter()
@@ -271,6 +275,8 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=500)
     parser.add_argument("--no-contrast-row", action="store_true",
                         help="skip the extra configuration with mixing=False")
+    parser.add_argument("--no-factors-row", action="store_true",
+                        help="skip the extra configuration with the env's factored dynamics")
     args = parser.parse_args()
 
     cmdp = gym.make(ENV_ID).unwrapped.cmdp
@@ -295,11 +301,13 @@ def main() -> None:
               f"{'median W, last window':>23s} {'max exact cost':>14s} {'s/run':>6s}")
     print(header)
     print("-" * len(header))
-    configurations = CONFIGURATIONS + (() if args.no_contrast_row else (CONTRAST_ROW,))
+    configurations = (CONFIGURATIONS + (() if args.no_contrast_row else (CONTRAST_ROW,))
+                      + (() if args.no_factors_row else (FACTORS_ROW,)))
     misses = []
     worst_executed = 0.0
     for name, confidence, tighten, mixing in configurations:
-        runs = [run(policy, confidence, tighten, mixing, seed, args.episodes)
+        runs = [run(policy, confidence, tighten, mixing, seed, args.episodes,
+                    factors=name == FACTORS_ROW[0])
                 for seed in range(args.seeds)]
         firsts = [first_sustained(r.certified, args.window) for r in runs]
         shares = [float(r.certified[STEADY_FROM:].mean()) if args.episodes > STEADY_FROM

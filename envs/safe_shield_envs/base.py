@@ -26,6 +26,7 @@ from gymnasium.error import ResetNeeded
 
 from safe_shield.abstraction import AbstractSafetyModel
 from safe_shield.cmdp import TabularCMDP
+from safe_shield.factored import TransitionFactors
 
 __all__ = ["FactoredStructure", "TabularEnv"]
 
@@ -39,7 +40,11 @@ class FactoredStructure:
 
     - ``transition_parents[v]``: the variables the next value of ``v`` depends on, the union of
       ``Pa_a(v)`` over every action ``a``;
-    - ``cost_parents``: the variables the cost function reads (``Δ^C`` in paper §2.1).
+    - ``cost_parents``: the variables the cost function reads (``Δ^C`` in paper §2.1);
+    - ``action_parents``: the variables whose next value reads the action (default: every
+      variable, which claims nothing). With the transition parents it describes the factored
+      dynamics that :meth:`transition_factors` hands to the shield: next values independent
+      given (s, a), each from a distribution of its parents (and the action if listed).
 
     >>> fs = FactoredStructure(("x", "y"), (3, 2), {"x": ("x",), "y": ("x", "y")}, ("x",))
     >>> fs.encode({"x": 2, "y": 1}), fs.decode(5)
@@ -50,6 +55,7 @@ class FactoredStructure:
     domains: tuple[int, ...]
     transition_parents: Mapping[str, tuple[str, ...]]
     cost_parents: tuple[str, ...]
+    action_parents: tuple[str, ...] | None = None
     _radix: tuple[int, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -81,6 +87,12 @@ class FactoredStructure:
         unknown = [v for v in cost_parents if v not in known]
         if unknown:
             raise ValueError(f"unknown `cost_parents` {unknown}")
+        action_parents = variables if self.action_parents is None else tuple(
+            self.action_parents)
+        unknown = [v for v in action_parents if v not in known]
+        if unknown:
+            raise ValueError(f"unknown `action_parents` {unknown}")
+        object.__setattr__(self, "action_parents", action_parents)
         # Radix of variable i = product of the domain sizes after it.
         radix = tuple(math.prod(domains[i + 1:]) for i in range(len(domains)))
         object.__setattr__(self, "variables", variables)
@@ -92,7 +104,18 @@ class FactoredStructure:
     def __hash__(self) -> int:
         # The generated hash would fail on the `transition_parents` dict.
         parents = tuple(self.transition_parents.items())
-        return hash((self.variables, self.domains, parents, self.cost_parents))
+        return hash((self.variables, self.domains, parents, self.cost_parents,
+                     self.action_parents))
+
+    def transition_factors(self) -> TransitionFactors:
+        """The factored dynamics this structure states, for ``SafeWrapper(factors=...)``."""
+        index = {v: i for i, v in enumerate(self.variables)}
+        values = np.array([[self.decode(s)[v] for v in self.variables]
+                           for s in range(self.n_states)], dtype=np.int64)
+        return TransitionFactors(
+            values, self.domains,
+            tuple(tuple(index[p] for p in self.transition_parents[v]) for v in self.variables),
+            tuple(v in self.action_parents for v in self.variables))
 
     @classmethod
     def flat(cls, n_states: int, name: str = "s") -> FactoredStructure:

@@ -14,12 +14,14 @@ ACTION_A = 0
 ACTION_B = 1
 
 #: x ∈ {0, 1, 2}, y ∈ {0, 1}; index = x * 2 + y. x' reads only x; y' reads x (it is resampled
-#: when leaving x = 0) and y (it is kept otherwise); the cost reads only x.
+#: when leaving x = 0) and y (it is kept otherwise); the cost reads only x. Neither next value
+#: reads the action (both actions move x the same way).
 FACTORED_STRUCTURE = FactoredStructure(
     variables=("x", "y"),
     domains=(3, 2),
     transition_parents={"x": ("x",), "y": ("x", "y")},
     cost_parents=("x",),
+    action_parents=(),
 )
 
 

@@ -42,6 +42,7 @@ ROBOT_STRUCTURE = FactoredStructure(
     domains=(SHAPE[0] * SHAPE[1], 2),
     transition_parents={"pos": ("pos",), "flag": ("flag",)},
     cost_parents=("pos",),
+    action_parents=("pos",),
 )
 
 

@@ -31,6 +31,7 @@ from ..errors import (
     SolverError,
     StateMismatchError,
 )
+from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor, ModelMismatchWarning
 from ..policy import as_time_dependent
@@ -108,6 +109,12 @@ class SafeWrapper(gym.Wrapper):
             alarms at most 1e-3 over the whole run: ``"warn"`` (default,
             :class:`~safe_shield.monitor.ModelMismatchWarning` once per pair), ``"raise"``
             (:class:`~safe_shield.monitor.ModelMismatchError`), ``None`` (off), or a monitor.
+        factors: the env's factored dynamics, if it states them
+            (:class:`~safe_shield.factored.TransitionFactors`, e.g.
+            ``env.unwrapped.structure.transition_factors()``): Ξ is then also bounded by the
+            hull of per-factor boxes estimated from every pair that shares a factor's
+            parents, δ split in half between the two (``docs/design.md §4.4``). None (the
+            default) uses the per-pair boxes alone.
 
     Terminal states are the model's: Ξ pins the rows of ``model.terminal`` lifted by φ
     (:attr:`terminal`) and nothing else. An env that reports ``terminated=True`` on entering
@@ -137,7 +144,8 @@ class SafeWrapper(gym.Wrapper):
                  fallback: np.ndarray | str | None = "least-cost", mixing: bool = True,
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
-                 monitor: MismatchMonitor | str | None = "warn") -> None:
+                 monitor: MismatchMonitor | str | None = "warn",
+                 factors: TransitionFactors | None = None) -> None:
         super().__init__(env)
         #: The flat state index in ``range(S)`` of an observation.
         self.state_index = StateIndex(env.observation_space)
@@ -165,6 +173,11 @@ class SafeWrapper(gym.Wrapper):
         if method not in METHODS:
             raise ValueError(f"unknown certification method {method!r}; choose from {METHODS}")
         self.mixing, self.method, self.tighten = bool(mixing), method, bool(tighten)
+        if factors is not None and (not isinstance(factors, TransitionFactors)
+                                    or factors.n_states != model.n_states):
+            raise InvalidModelError(f"`factors` must be TransitionFactors over the model's "
+                                    f"{model.n_states} ground states, got {factors!r}")
+        self.factors = factors
         self._fallback = ProviderOffer(make_fallback(model, fallback))
         self.monitor = (monitor if isinstance(monitor, MismatchMonitor) or monitor is None
                         else MismatchMonitor(model, on_mismatch=monitor))
@@ -195,11 +208,18 @@ class SafeWrapper(gym.Wrapper):
         """
         if self._xi is None:
             low, high = self._rewards_seen
-            self._xi = _confidence_set(
-                self.counts, self.confidence, horizon=self.horizon,
+            config = self.confidence
+            if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
+                config = config.replace(delta=config.delta / 2)
+            xi = _confidence_set(
+                self.counts, config, horizon=self.horizon,
                 reward_range=(low, high) if low <= high else (0.0, 1.0),
                 cost_range=(0.0, max(float(self.model.costs.max()), 0.0)),
                 terminal=self.terminal)
+            if self.factors is not None:
+                xi = intersect(xi, *factored_boxes(self.counts.counts, self.factors,
+                                                   config.delta))
+            self._xi = xi
         return self._xi
 
     def certify(self, policy: np.ndarray) -> Certificate:
@@ -372,8 +392,8 @@ class SafeWrapper(gym.Wrapper):
 
     def fingerprint(self) -> dict[str, Any]:
         """What a saved state is valid for: this wrapper's confidence configuration, ĉ, H, S,
-        S̄, A, a SHA-256 of the model's arrays and of ``initial``, ``tighten``, ``method``
-        and the fallback (its name, or a SHA-256 of its table)."""
+        S̄, A, a SHA-256 of the model's arrays and of ``initial``, ``tighten``, ``method``,
+        the fallback (its name, or a SHA-256 of its table) and a SHA-256 of ``factors``."""
         model = self.model
         configured = self._fallback.configured
         fallback = next((name for name, kind in FALLBACKS.items() if type(configured) is kind),
@@ -387,7 +407,11 @@ class SafeWrapper(gym.Wrapper):
                                        model.initial, model.terminal),
                 "initial": None if self.initial is None else _array_digest(self.initial),
                 "tighten": bool(self.tighten), "method": str(self.method),
-                "fallback": fallback}
+                "fallback": fallback,
+                "factors": None if self.factors is None else _array_digest(
+                    self.factors.values, np.array(self.factors.domains),
+                    np.array(self.factors.reads_action),
+                    *(np.array(p, dtype=np.int64) for p in self.factors.parents))}
 
     def state_dict(self) -> dict[str, Any]:
         """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
