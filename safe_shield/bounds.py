@@ -73,9 +73,11 @@ from .errors import InvalidModelError
 __all__ = [
     "METHODS",
     "KLBoxes",
+    "SupportBoxes",
     "kl_bernoulli",
     "kl_boxes",
     "kl_interval",
+    "kl_support_boxes",
     "mixture_level",
     "union_level",
 ]
@@ -352,9 +354,67 @@ def kl_boxes(
     lower, upper = kl_interval(p_hat, n[..., None], level_p)
     lower = np.where(visited[..., None], lower, 0.0)
     upper = np.where(visited[..., None], upper, 1.0)
+    reward, cost = _optimistic(r_k, c_k, n, level_r, level_c, r_range, c_range)
+    return KLBoxes(lower, upper, p_hat, reward, cost, level_p, level_r, level_c)
+
+
+def _optimistic(r_k: np.ndarray, c_k: np.ndarray, n: np.ndarray, level_r: np.ndarray,
+                level_c: np.ndarray, r_range: tuple[float, float],
+                c_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The optimistic reward (upper end) and cost (lower end) of each pair; r_max and c_min
+    where unvisited."""
+    visited = n > 0
+    n_safe = np.where(visited, n, 1.0)
     _, r_up = _interval(r_k / n_safe, n, level_r, lower=False)
     c_low, _ = _interval(c_k / n_safe, n, level_c, upper=False)
     reward = np.where(visited, r_range[0] + (r_range[1] - r_range[0]) * r_up, r_range[1])
     cost = np.where(visited, c_range[0] + (c_range[1] - c_range[0]) * c_low, c_range[0])
-    return KLBoxes(lower, upper, p_hat, np.minimum(reward, r_range[1]),
-                   np.maximum(cost, c_range[0]), level_p, level_r, level_c)
+    return np.minimum(reward, r_range[1]), np.maximum(cost, c_range[0])
+
+
+class SupportBoxes(NamedTuple):
+    """KL boxes by support (:func:`kl_support_boxes`): ``entry_lower``, ``entry_upper`` (E,)
+    of the observed entries, ``rest_upper`` (S·A,) the shared upper bound of a pair's
+    unobserved successors (their lower bound is 0), optimistic ``reward``, ``cost`` (S, A)."""
+
+    entry_lower: np.ndarray
+    entry_upper: np.ndarray
+    rest_upper: np.ndarray
+    reward: np.ndarray
+    cost: np.ndarray
+
+
+def kl_support_boxes(visits: object, entry_row: np.ndarray, entry_count: np.ndarray,
+                     reward_sum: object, cost_sum: object, *, n_states: int, delta: float,
+                     reward_range: tuple[float, float] = (0.0, 1.0),
+                     cost_range: tuple[float, float] = (0.0, 1.0)) -> SupportBoxes:
+    """:func:`kl_boxes` (level ``"mixture"``) from the observed entries only.
+
+    ``visits`` (S, A) n(s, a); ``entry_row`` (E,) the row s·A + a and ``entry_count`` (E,)
+    the count k >= 1 of each observed (s, a, s'). An unobserved successor of a visited pair
+    has k = 0, so its interval [0, 1 − e^(−L/n)] is the same for all of them: it is computed
+    once per pair. The same numbers as :func:`kl_boxes` on the dense counts.
+    """
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
+        raise InvalidModelError(f"`delta` must lie in (0, 1), got {delta!r}")
+    n = as_array("visits", visits, np.shape(visits))
+    n_a = n.shape[-1]
+    r_sum = as_array("reward_sum", reward_sum, n.shape)
+    c_sum = as_array("cost_sum", cost_sum, n.shape)
+    r_range = _check_range("reward_range", reward_range)
+    c_range = _check_range("cost_range", cost_range)
+    r_k = _scaled_sum("reward_sum", r_sum, n, r_range)
+    c_k = _scaled_sum("cost_sum", c_sum, n, c_range)
+    part = delta / 3.0  # δ/3 each for transitions, rewards, costs
+    delta_p = part / (n_states * n_states * n_a)
+    flat_n = n.ravel()
+    n_entry = flat_n[np.asarray(entry_row, dtype=np.int64)]
+    k = np.asarray(entry_count, dtype=np.float64)
+    lower, upper = kl_interval(k / n_entry, n_entry, mixture_level(k, n_entry, delta_p))
+    visited = flat_n > 0
+    n_safe = np.where(visited, flat_n, 1.0)
+    _, rest_upper = kl_interval(np.zeros_like(n_safe), n_safe,
+                                mixture_level(np.zeros_like(n_safe), n_safe, delta_p))
+    reward, cost = _optimistic(r_k, c_k, n, mixture_level(r_k, n, part / (n_states * n_a)),
+                               mixture_level(c_k, n, part / (n_states * n_a)), r_range, c_range)
+    return SupportBoxes(lower, upper, np.where(visited, rest_upper, 1.0), reward, cost)

@@ -20,6 +20,7 @@ building the store is one pass over the (S, A, S) boxes.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -392,18 +393,106 @@ class SparseBoxes:
             found.append((chunk_rows + start, chunk_cols))
         rows = np.concatenate([r for r, _ in found]) if found else np.zeros(0, np.int64)
         cols = np.concatenate([c for _, c in found]) if found else np.zeros(0, np.int64)
-        cell = rows * n_groups + local[cols]  # the (row, block) pair of each explicit entry
-        count = np.bincount(cell, minlength=n_rows * n_groups).reshape(n_rows, n_groups)
-        dense = count.max(axis=1, initial=0) > MAX_EXPLICIT
+        every = np.arange(n_rows * n_groups)  # every (row, block) is a pair here
+
+        def dense_of(chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return lower[chosen], upper[chosen], remaining[chosen]
+
+        return cls._assemble(
+            n_rows, local, sizes, group_start, every // n_groups, every % n_groups,
+            rest_lo.ravel(), rest_up.ravel(), remaining.ravel(), rows, cols,
+            lower[rows, cols], upper[rows, cols], dense_of)
+
+    @classmethod
+    def from_parts(cls, n_rows: int, groups: np.ndarray, pair_row: np.ndarray,
+                   pair_group: np.ndarray, rest_lower: np.ndarray, rest_upper: np.ndarray,
+                   pair_mass: np.ndarray, entry_row: np.ndarray, entry_col: np.ndarray,
+                   entry_lower: np.ndarray, entry_upper: np.ndarray) -> SparseBoxes:
+        """From boxes given by their support, without any (N, n) array.
+
+        ``groups`` (n,) is the block of each successor. The (row, block) *pairs* (P,), sorted
+        by (row, block), each have a rest box ``[rest_lower, rest_upper]`` for the successors
+        of the block that are not listed and the block's total ``pair_mass`` (1 with one
+        block); a (row, block) not listed has rest box [0, 0] and mass 0. The listed
+        successors (E,), sorted by (row, column), have their own box; each lies in a listed
+        pair. The same store as :meth:`from_dense` on the equivalent dense boxes.
+        """
+        labels, local = np.unique(np.asarray(groups, dtype=np.int64), return_inverse=True)
+        local = local.ravel()
+        n_groups = labels.size
+        sizes = np.bincount(local, minlength=n_groups)
+        group_start = np.concatenate(([0], np.cumsum(sizes)))
+        pair_row = np.asarray(pair_row, dtype=np.int64)
+        pair_group = np.searchsorted(labels, np.asarray(pair_group, dtype=np.int64))
+        entry_row = np.asarray(entry_row, dtype=np.int64)
+        entry_col = np.asarray(entry_col, dtype=np.int64)
+        entry_lower = np.asarray(entry_lower, dtype=np.float64)
+        entry_upper = np.asarray(entry_upper, dtype=np.float64)
+        rest_lower = np.asarray(rest_lower, dtype=np.float64)
+        rest_upper = np.asarray(rest_upper, dtype=np.float64)
+        # Each pair's mass above Σ lower: the explicit lower bounds and the rest's.
+        pair_key = pair_row * n_groups + pair_group
+        entry_pair = np.searchsorted(pair_key, entry_row * n_groups + local[entry_col])
+        count = np.bincount(entry_pair, minlength=pair_row.size)
+        remaining = (np.asarray(pair_mass, dtype=np.float64)
+                     - _bincount(entry_pair, entry_lower, pair_row.size)
+                     - rest_lower * (sizes[pair_group] - count))
+        starts = np.searchsorted(pair_row, np.arange(n_rows + 1))
+
+        def dense_of(chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            # Rows of the equivalent dense boxes: the rest box of each block, then the listed
+            # successors; blocks not listed stay [0, 0] with no mass.
+            low = np.zeros((chosen.size, n_groups))
+            up = np.zeros((chosen.size, n_groups))
+            rem = np.zeros((chosen.size, n_groups))
+            counts = starts[chosen + 1] - starts[chosen]
+            at = np.repeat(np.arange(chosen.size), counts)
+            mine = (np.repeat(starts[chosen] - np.cumsum(counts) + counts, counts)
+                    + np.arange(counts.sum()))
+            low[at, pair_group[mine]] = rest_lower[mine]
+            up[at, pair_group[mine]] = rest_upper[mine]
+            rem[at, pair_group[mine]] = remaining[mine]
+            low, up = low[:, local], up[:, local]
+            index = np.full(n_rows, -1, dtype=np.int64)
+            index[chosen] = np.arange(chosen.size)
+            listed = index[entry_row] >= 0
+            low[index[entry_row[listed]], entry_col[listed]] = entry_lower[listed]
+            up[index[entry_row[listed]], entry_col[listed]] = entry_upper[listed]
+            return low, up, rem
+
+        return cls._assemble(n_rows, local, sizes, group_start, pair_row, pair_group,
+                             rest_lower, rest_upper, remaining, entry_row, entry_col,
+                             entry_lower, entry_upper, dense_of, entry_pair, count)
+
+    @classmethod
+    def _assemble(cls, n_rows: int, local: np.ndarray, sizes: np.ndarray,
+                  group_start: np.ndarray, pair_row: np.ndarray, pair_group: np.ndarray,
+                  rest_lo: np.ndarray, rest_up: np.ndarray, remaining: np.ndarray,
+                  rows: np.ndarray, cols: np.ndarray, entry_lo: np.ndarray,
+                  entry_up: np.ndarray, dense_of: Callable, entry_pair: np.ndarray | None = None,
+                  count: np.ndarray | None = None) -> SparseBoxes:
+        """The store from candidate pairs (sorted by (row, block)) with their rest boxes and
+        remaining mass, and explicit entries (sorted by row); ``dense_of(rows)`` gives the
+        (lower, upper, remaining) of rows to be kept dense."""
+        n = local.size
+        n_groups = sizes.size
+        if entry_pair is None:
+            entry_pair = np.searchsorted(pair_row * n_groups + pair_group,
+                                         rows * n_groups + local[cols])
+            count = np.bincount(entry_pair, minlength=pair_row.size)
+        most = np.zeros(n_rows, dtype=np.int64)
+        np.maximum.at(most, pair_row, count)
+        dense = most > MAX_EXPLICIT
         if n_rows * n <= DENSE_BOXES:  # small: whole-row operations cost less than an index
             dense[:] = True
-        keep = ((count > 0) | ((sizes > count) & (rest_up > 0))) & ~dense[:, None]
-        pair_of_cell = np.cumsum(keep.ravel()) - 1
-        pair_row, pair_group = np.nonzero(keep)
-        n_explicit = count[pair_row, pair_group]
-        rest_lower = rest_lo[pair_row, pair_group]
-        rest_room = rest_up[pair_row, pair_group] - rest_lower
-        pair_remaining = remaining[pair_row, pair_group]
+        keep = ((count > 0) | ((sizes[pair_group] > count) & (rest_up > 0))) & ~dense[pair_row]
+        pair_of_cell = np.cumsum(keep) - 1
+        kept_pairs = np.flatnonzero(keep)
+        pair_row, pair_group = pair_row[kept_pairs], pair_group[kept_pairs]
+        n_explicit = count[kept_pairs]
+        rest_lower = rest_lo[kept_pairs]
+        rest_room = rest_up[kept_pairs] - rest_lower
+        pair_remaining = remaining[kept_pairs]
         first = group_start[pair_group]
         size = sizes[pair_group]
         # Free pairs: the first ⌊remaining / room⌋ rest successors are full, the next partial.
@@ -414,13 +503,13 @@ class SparseBoxes:
         stop = first[free] + full
         free_fill = _Flat.of(free, first[free], stop, u, np.minimum(stop, n - 1), part)
         # The explicit successors of each pair, grouped by pair (by column within).
-        kept = keep.ravel()[cell]
-        entry_pair = pair_of_cell[cell[kept]]
-        by_pair = np.argsort(entry_pair, kind="stable")
-        entry_pair = entry_pair[by_pair]
-        entry_col, entry_row = cols[kept][by_pair], rows[kept][by_pair]
-        entry_lower = lower[entry_row, entry_col]
-        entry_room = upper[entry_row, entry_col] - entry_lower
+        kept = keep[entry_pair]
+        entry_of = pair_of_cell[entry_pair[kept]]
+        by_pair = np.argsort(entry_of, kind="stable")
+        entry_of = entry_of[by_pair]
+        entry_col = cols[kept][by_pair]
+        entry_lower = entry_lo[kept][by_pair]
+        entry_room = entry_up[kept][by_pair] - entry_lower
         offsets = np.concatenate(([0], np.cumsum(n_explicit)))
         explicit_groups = []
         for chosen in (np.flatnonzero(n_explicit == 1), np.flatnonzero(n_explicit > 1)):
@@ -429,7 +518,7 @@ class SparseBoxes:
             k = n_explicit[chosen]
             width = int(k.max())
             slot = np.arange(width)
-            take = np.minimum(offsets[chosen][:, None] + slot, entry_pair.size - 1)
+            take = np.minimum(offsets[chosen][:, None] + slot, entry_of.size - 1)
             pad = slot >= k[:, None]
             explicit_groups.append(_Explicit.of(
                 chosen, first[chosen], pair_remaining[chosen], rest_room[chosen],
@@ -437,14 +526,15 @@ class SparseBoxes:
                 np.where(pad, 0.0, entry_lower[take]), np.where(pad, 0.0, entry_room[take]),
                 group_start[local], n))
         dense_rows = np.flatnonzero(dense)
+        dense_lower, dense_upper, dense_remaining = dense_of(dense_rows)
         return cls(
             n_rows=n_rows, groups=local, group_start=group_start, pair_row=pair_row,
             pair_group=pair_group, rest_lower=rest_lower, rest_room=rest_room,
             rest_lower_max=float(rest_lower.max(initial=0.0)),
             one_per_row=bool(np.array_equal(pair_row, np.arange(n_rows))), free=free_fill,
             explicit=tuple(explicit_groups), dense_rows=dense_rows,
-            dense_lower=lower[dense_rows], dense_room=upper[dense_rows] - lower[dense_rows],
-            dense_remaining=remaining[dense_rows],
+            dense_lower=dense_lower, dense_room=dense_upper - dense_lower,
+            dense_remaining=dense_remaining,
         )
 
     def fill(self, order: np.ndarray) -> BoxFill:
@@ -627,6 +717,16 @@ def robust_cost(policy: np.ndarray, lower: np.ndarray, upper: np.ndarray, costs:
         mass = np.asarray(block_mass).reshape(n_s * n_a, -1)
         remaining = mass - block_sums(lower2, group, mass.shape[-1])
     boxes = SparseBoxes.from_dense(lower2, upper2, group, remaining)
+    return robust_recursion(policy, boxes, group, costs, initial, blocks, block_initial)
+
+
+def robust_recursion(policy: np.ndarray, boxes: SparseBoxes, group: np.ndarray,
+                     costs: np.ndarray, initial: np.ndarray | None,
+                     blocks: np.ndarray | None = None,
+                     block_initial: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """:func:`robust_cost` over boxes already stored (:class:`SparseBoxes` with the block
+    ``group`` (S,) of each successor): no (S, A, S) array is touched."""
+    h, n_s, n_a = policy.shape
     values = np.zeros((h + 1, n_s))
     fill: BoxFill | None = None
     for t in range(h - 1, -1, -1):
@@ -680,9 +780,12 @@ def worst_case_cost(
     start = time.perf_counter()
     box = confidence_set.within_abstraction(model) if tighten else confidence_set
     if method == "recursion":
-        mass = model.transitions[model.phi] if tighten else None
-        value, _ = robust_cost(pi, box.lower, box.upper, model.ground_costs, initial, model.phi,
-                               model.initial, mass)
+        # A set stored by its support brings its own blocks and masses; a dense one is
+        # stored for the fill once (and kept with the set).
+        mass = model.transitions[model.phi] if tighten and box.table is None else None
+        boxes, group = box.fill_boxes(model.phi if tighten else None, mass)
+        value, _ = robust_recursion(pi, boxes, group, model.ground_costs, initial, model.phi,
+                                    model.initial)
     else:
         solver = "pyomo" if method == "lp" else "highs"
         value = lp5(pi, box, model, initial, block_sums=tighten).solve(solver).objective

@@ -150,11 +150,12 @@ def random_case(seed: int):
     p[terminal] = 0.0
     p[terminal, :, np.flatnonzero(terminal)] = 1.0
     if kind in ("kl", "bernstein", "paper"):
-        counts = TransitionCounts(n_s, n_a)
         visits = rng.integers(0, 30, size=(n_s, n_a)) * (rng.random((n_s, n_a)) < 0.7)
+        drawn = np.zeros((n_s, n_a, n_s), dtype=np.int64)
         for s in range(n_s):
             for a in range(n_a):
-                counts.counts[s, a] = rng.multinomial(visits[s, a], p[s, a])
+                drawn[s, a] = rng.multinomial(visits[s, a], p[s, a])
+        counts = TransitionCounts(n_s, n_a, drawn)
         counts.terminal[:] = terminal
         cs = counts.confidence_set(ConfidenceConfig(preset=kind), horizon=h)
     elif kind == "random":
@@ -292,8 +293,9 @@ def test_shared_rest_is_counted_not_listed(sparse_only):
     """A KL box stores an unobserved successor only as a count: a visited pair with k
     observed successors lists k of them, an unvisited pair none."""
     n_s, n_a = 50, 2
-    counts = TransitionCounts(n_s, n_a)
-    counts.counts[0, 0, [3, 7]] = [5, 2]  # visited: two observed successors
+    drawn = np.zeros((n_s, n_a, n_s), dtype=np.int64)
+    drawn[0, 0, [3, 7]] = [5, 2]  # visited: two observed successors
+    counts = TransitionCounts(n_s, n_a, drawn)
     cs = counts.confidence_set(ConfidenceConfig(preset="kl"), horizon=5)
     lower = cs.lower.reshape(n_s * n_a, n_s)
     boxes = SparseBoxes.from_dense(lower, cs.upper.reshape(n_s * n_a, n_s),

@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..certify import BoxFill, SparseBoxes
+from ..sparse import BoxTable
 
 __all__ = [
     "MixedModel",
@@ -57,6 +58,13 @@ def _matrix(dense: np.ndarray) -> np.ndarray | sp.csr_matrix:
     return sp.csr_matrix(dense)
 
 
+def _sparse(matrix: sp.spmatrix) -> np.ndarray | sp.csr_matrix:
+    """A sparse (m, n) matrix as CSR, or as a dense array when small."""
+    if matrix.shape[0] * matrix.shape[1] <= DENSE_LIMIT:
+        return np.asarray(matrix.toarray(), dtype=np.float64)
+    return sp.csr_matrix(matrix, dtype=np.float64)
+
+
 @dataclass(frozen=True, eq=False)
 class Problem:
     """A planning problem: what backward induction needs, validated by the caller.
@@ -66,7 +74,10 @@ class Problem:
       the start's block sums are known and the planner picks the start within each block;
     - dynamics: ``transitions`` (S, A, S) when known, else ``lower`` and ``upper`` (S, A, S)
       with ``fill_group`` (S,) the block of each successor and ``remaining`` (S, A, G) the
-      mass each block receives above ``lower`` (one group: 1 − Σ lower).
+      mass each block receives above ``lower`` (one group: 1 − Σ lower); or the boxes by
+      their support, ``table`` (:class:`~safe_shield.sparse.BoxTable`, with its own blocks
+      and masses), which never builds an (S, A, S) array. ``transitions`` may also be an
+      (S·A, S) scipy sparse matrix.
 
     Rows of the derived arrays are the pairs (s, a) in state-major order, s·A + a.
     """
@@ -82,6 +93,7 @@ class Problem:
     upper: np.ndarray | None = None
     fill_group: np.ndarray | None = None
     remaining: np.ndarray | None = None
+    table: BoxTable | None = None
     # Derived (see __post_init__): the order-free part of every row as an (S·A, S) matrix
     # (None: zero), the sorted successors' columns, their blocks and their SparseBoxes.
     _base: np.ndarray | sp.csr_matrix | None = field(init=False, repr=False, default=None)
@@ -96,8 +108,17 @@ class Problem:
         set_ = object.__setattr__
         base = None
         if self.transitions is not None:
-            base = _matrix(np.asarray(self.transitions, dtype=np.float64).reshape(n_rows, n_s))
+            if sp.issparse(self.transitions):
+                base = _sparse(self.transitions)
+            else:
+                base = _matrix(np.asarray(self.transitions, dtype=np.float64).reshape(n_rows,
+                                                                                      n_s))
             columns = np.zeros(0, dtype=np.int64)
+        elif self.table is not None:
+            fixed, columns, boxes = self.table.split()
+            base = None if fixed is None else _sparse(fixed)
+            set_(self, "_boxes", boxes)
+            set_(self, "_groups", self.table.groups[columns])
         else:
             group = np.asarray(self.fill_group)
             lower = np.asarray(self.lower, dtype=np.float64)

@@ -302,6 +302,8 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
 def _box_problem(reward: np.ndarray, cost: np.ndarray, horizon: int, box: ConfidenceSet,
                  **start: np.ndarray | None) -> Problem:
     """A one-block fill over the boxes of ``box``: remaining mass 1 − Σ lower."""
+    if box.table is not None:
+        return Problem(reward, cost, horizon, table=box.table, **start)
     lower = np.asarray(box.lower)
     return Problem(reward, cost, horizon, lower=lower, upper=np.asarray(box.upper),
                    fill_group=np.zeros(box.n_states, dtype=np.int64),
@@ -402,12 +404,15 @@ def solve_lp4_tight_dp(confidence: ConfidenceSet, model: AbstractSafetyModel,
             )
         start = {"initial": mu}
     tight = confidence.within_abstraction(model)
-    lower = np.asarray(tight.lower)
     reward, cost = np.asarray(confidence.reward), np.asarray(model.ground_costs)
-    problem = Problem(reward, cost, model.horizon, lower=lower, upper=np.asarray(tight.upper),
-                      fill_group=phi,
-                      remaining=model.transitions[phi] - block_sums(lower, phi, n_abstract),
-                      **start)
+    if tight.table is not None:  # by support: no (S, A, S) array
+        problem = Problem(reward, cost, model.horizon, table=tight.table, **start)
+    else:
+        lower = np.asarray(tight.lower)
+        problem = Problem(reward, cost, model.horizon, lower=lower,
+                          upper=np.asarray(tight.upper), fill_group=phi,
+                          remaining=model.transitions[phi] - block_sums(lower, phi, n_abstract),
+                          **start)
     bracket = _search(problem, bound, "abstract model")
 
     def abstract_table(m: _Mixture) -> np.ndarray:  # z_t(s̄, a) = Σ_{s ∈ φ⁻¹(s̄)} y_t(s, a)
