@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ._validation import check_number
 from .cmdp import TabularCMDP
@@ -57,7 +58,9 @@ def _terminal_hint(cmdp: TabularCMDP, phi: np.ndarray, s1: int, s2: int,
                 "phi[cmdp.terminal] = phi.max() + 1)")
     if terminal[s1]:
         return ""
-    ends = cmdp.transitions[[s1, s2], action][:, terminal].sum(axis=1)
+    rows = [s1 * cmdp.n_actions + action, s2 * cmdp.n_actions + action]
+    ends = np.asarray(cmdp.transition_matrix[rows][:, np.flatnonzero(terminal)].sum(axis=1)
+                      ).ravel()
     if abs(ends[0] - ends[1]) <= IRRELEVANCE_ATOL:
         return ""
     return (f"; under action {action} the episode ends (a terminal state is entered) with "
@@ -221,20 +224,48 @@ class AbstractSafetyModel:
         if np.any(representative < 0):
             b = int(np.flatnonzero(representative < 0)[0])
             raise InvalidModelError(f"`phi` is not onto: abstract state {b} has no ground state")
-        # Σ_{s' ∈ φ⁻¹(b)} P(s'|s,a) (S, A, S̄), summing each block's columns in one pass.
-        order = np.argsort(phi, kind="stable")
-        starts = np.searchsorted(phi[order], np.arange(n_abs))
-        block_sums = np.add.reduceat(cmdp.transitions[:, :, order], starts, axis=-1)
         rep_of = representative[phi]
-        diff = np.abs(block_sums - block_sums[rep_of])
-        if np.any(diff > atol):
-            s2, a, b = (int(i) for i in np.argwhere(diff > atol)[0])
+        n_a = cmdp.n_actions
+        if cmdp.is_sparse:  # block sums of the stored successors only: (S·A, S̄) sparse
+            onehot = sp.csr_matrix((np.ones(n_s), (np.arange(n_s), phi)), shape=(n_s, n_abs))
+            sums = sp.csr_matrix(cmdp.transition_matrix @ onehot)
+            rep_rows = (rep_of[:, None] * n_a + np.arange(n_a)).ravel()
+            delta = abs(sums - sums[rep_rows]).tocoo()
+            wrong = delta.data > atol
+            first = None
+            if wrong.any():
+                at = np.lexsort((delta.col[wrong], delta.row[wrong]))[0]
+                row, b = int(delta.row[wrong][at]), int(delta.col[wrong][at])
+                first = (row // n_a, row % n_a, b)
+            variation = 0.5 * np.asarray(delta.sum(axis=1)).reshape(n_s, n_a)
+
+            def block_sum(s: int, a: int, b: int) -> float:
+                return float(sums[s * n_a + a, b])
+
+            transitions = sums[(representative[:, None] * n_a + np.arange(n_a)).ravel()
+                               ].toarray().reshape(n_abs, n_a, n_abs)
+        else:
+            # Σ_{s' ∈ φ⁻¹(b)} P(s'|s,a) (S, A, S̄), summing each block's columns in one pass.
+            order = np.argsort(phi, kind="stable")
+            starts = np.searchsorted(phi[order], np.arange(n_abs))
+            block_sums = np.add.reduceat(cmdp.transitions[:, :, order], starts, axis=-1)
+            diff = np.abs(block_sums - block_sums[rep_of])
+            first = (tuple(int(i) for i in np.argwhere(diff > atol)[0])
+                     if np.any(diff > atol) else None)
+            variation = 0.5 * diff.sum(axis=-1)
+
+            def block_sum(s: int, a: int, b: int) -> float:
+                return float(block_sums[s, a, b])
+
+            transitions = block_sums[representative]
+        if first is not None:
+            s2, a, b = first
             s1 = int(rep_of[s2])
             raise InvalidModelError(
                 f"phi is not cost-model-irrelevant (Def. 3.1): ground states {s1} and {s2} "
                 f"share abstract state {int(phi[s1])}, but under action {a} they reach abstract "
-                f"state {b} with probability {block_sums[s1, a, b]:.6g} and "
-                f"{block_sums[s2, a, b]:.6g}{_terminal_hint(cmdp, phi, s1, s2, a)}"
+                f"state {b} with probability {block_sum(s1, a, b):.6g} and "
+                f"{block_sum(s2, a, b):.6g}{_terminal_hint(cmdp, phi, s1, s2, a)}"
             )
         cdiff = np.abs(cmdp.costs - cmdp.costs[rep_of])
         if np.any(cdiff > atol):
@@ -246,9 +277,8 @@ class AbstractSafetyModel:
                 f"{cmdp.costs[s1, a]:.6g} and {cmdp.costs[s2, a]:.6g}"
                 f"{_terminal_hint(cmdp, phi, s1, s2, a)}"
             )
-        _check_mismatch_cost(0.5 * diff.sum(axis=-1), cdiff, rep_of, phi,
-                             float(cmdp.costs.max()), cmdp.horizon)
-        transitions = block_sums[representative]
+        _check_mismatch_cost(variation, cdiff, rep_of, phi, float(cmdp.costs.max()),
+                             cmdp.horizon)
         # Keep the abstract rows exact distributions despite float sums.
         transitions = transitions / transitions.sum(axis=-1, keepdims=True)
         initial = np.bincount(phi, weights=cmdp.initial, minlength=n_abs)

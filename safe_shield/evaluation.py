@@ -40,8 +40,13 @@ def evaluate(cmdp: TabularCMDP, policy: np.ndarray) -> Evaluation:
     # Stack reward and cost so one recursion computes both: shape (2, H+1, S).
     values = np.zeros((2, h + 1, n_s))
     signal = np.stack([cmdp.rewards, cmdp.costs])  # (2, S, A)
+    n_a = cmdp.n_actions
     for t in range(h - 1, -1, -1):
-        q = signal + np.einsum("sak,ck->csa", cmdp.transitions, values[:, t + 1])
+        if cmdp.is_sparse:  # (S·A, S) @ (S, 2): no dense model is built
+            ahead = (cmdp.transition_matrix @ values[:, t + 1].T).T.reshape(2, n_s, n_a)
+        else:
+            ahead = np.einsum("sak,ck->csa", cmdp.transitions, values[:, t + 1])
+        q = signal + ahead
         values[:, t] = np.einsum("sa,csa->cs", pi[t], q)
     total = values[:, 0] @ cmdp.initial
     return Evaluation(float(total[0]), float(total[1]), values[0], values[1])
@@ -51,5 +56,9 @@ def min_expected_cost(cmdp: TabularCMDP) -> float:
     """The minimum expected cost any policy achieves (deterministic dynamic programming)."""
     v = np.zeros(cmdp.n_states)
     for _ in range(cmdp.horizon):
-        v = (cmdp.costs + cmdp.transitions @ v).min(axis=1)
+        if cmdp.is_sparse:
+            ahead = (cmdp.transition_matrix @ v).reshape(cmdp.n_states, cmdp.n_actions)
+        else:
+            ahead = cmdp.transitions @ v
+        v = (cmdp.costs + ahead).min(axis=1)
     return float(cmdp.initial @ v)

@@ -69,6 +69,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.special import gammaln
 
 from .abstraction import AbstractSafetyModel
@@ -261,14 +262,40 @@ class MismatchMonitor:
         """Every pair (s̄, a) flagged so far; a rejection stands even if later data dilute it."""
         return frozenset(self._flagged)
 
-    def block_counts(self, counts: np.ndarray) -> np.ndarray:
-        """N(s̄, a, b) (S̄, A, S̄) from ground counts n(s, a, s') (S, A, S), validated."""
+    def block_counts(self, counts: np.ndarray | sp.spmatrix) -> np.ndarray:
+        """N(s̄, a, b) (S̄, A, S̄) from ground counts n(s, a, s'), validated: an (S, A, S)
+        array, or an (S·A, S) sparse matrix (row s·A + a, as ``TransitionCounts.matrix``)."""
+        if sp.issparse(counts):
+            return self._sparse_block_counts(counts)
         n = self._validate(counts)
         # φ is onto, so every segment is non-empty and reduceat sums exactly its block.
         to_blocks = np.add.reduceat(n[:, :, self._order], self._starts, axis=2)
         return np.add.reduceat(to_blocks[self._order], self._starts, axis=0)
 
-    def check(self, counts: np.ndarray) -> list[ModelMismatch]:
+    def _sparse_block_counts(self, counts: sp.spmatrix) -> np.ndarray:
+        """:meth:`block_counts` of an (S·A, S) sparse matrix, in its stored entries."""
+        n_s, n_a = self.model.n_states, self.model.n_actions
+        if counts.shape != (n_s * n_a, n_s):
+            raise InvalidModelError(f"sparse `counts` must have shape (S·A, S) = "
+                                    f"{(n_s * n_a, n_s)}, got {counts.shape}")
+        coo = sp.coo_matrix(counts)
+        data = np.asarray(coo.data)
+        if data.dtype == bool or not (np.issubdtype(data.dtype, np.integer)
+                                      or np.issubdtype(data.dtype, np.floating)):
+            raise InvalidModelError(f"`counts` must hold integer counts, got dtype {data.dtype}")
+        bad = (data < 0) | ~np.isfinite(data) | (data != np.round(data))
+        if bad.any():
+            i = int(np.argmax(bad))
+            s, a = divmod(int(coo.row[i]), n_a)
+            raise InvalidModelError(f"`counts`[{s}, {a}, {int(coo.col[i])}] is not a whole "
+                                    f"count >= 0: {data[i].item()!r}")
+        phi = self.model.phi
+        out = np.zeros((self.model.n_abstract, n_a, self.model.n_abstract), dtype=np.int64)
+        np.add.at(out, (phi[coo.row // n_a], coo.row % n_a, phi[coo.col]),
+                  data.astype(np.int64))
+        return out
+
+    def check(self, counts: np.ndarray | sp.spmatrix) -> list[ModelMismatch]:
         """Test every visited non-terminal pair; return the flagged ones, ordered by (s̄, a).
 
         Warns for pairs flagged for the first time (``"warn"``) or raises

@@ -94,12 +94,14 @@ def solve(cmdp: TabularCMDP, *, solver: str = "dp") -> Solution:
     meets ``cmdp.cost_bound``. ``cost`` is exact and never above the bound by more than
     EXACT_SLACK.
     """
+    if solver == "dp":
+        # The DP's own least-cost plan (λ = ∞) decides feasibility, with the same error: a
+        # separate minimum-cost recursion first would only repeat that induction.
+        found = solve_lp1_dp(cmdp)
+        return Solution(found.policy, found.value, found.cost, found.value, found.seconds)
     min_cost = min_expected_cost(cmdp)
     if min_cost > cmdp.cost_bound + EXACT_SLACK:
         raise InfeasibleBoundError.below_minimum("CMDP", min_cost, cmdp.cost_bound)
-    if solver == "dp":
-        found = solve_lp1_dp(cmdp)
-        return Solution(found.policy, found.value, found.cost, found.value, found.seconds)
     policy, objective, cost, seconds = solve_within_bound(
         _lp1_at(cmdp, solver), lambda pi: evaluate(cmdp, pi).cost, cmdp.cost_bound
     )

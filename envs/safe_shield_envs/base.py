@@ -145,7 +145,8 @@ class TabularEnv(gym.Env[int, int]):
     """Samples episodes of a known tabular CMDP; the cost of each step is in ``info["cost"]``.
 
     - ``reset`` draws s_0 from ``cmdp.initial`` with ``self.np_random``; its info is ``{}``.
-    - ``step(a)`` draws s' from ``cmdp.transitions[s, a]`` and returns
+    - ``step(a)`` draws s' from ``cmdp.transitions[s, a]`` (from the stored successors of a
+      sparse model) and returns
       ``(s', cmdp.rewards[s, a], cmdp.terminal[s'], False, {"cost": cmdp.costs[s, a]})``.
       Rewards and costs are the model's expected values (the paper's envs are deterministic
       in both).
@@ -187,7 +188,8 @@ class TabularEnv(gym.Env[int, int]):
         self.action_space = spaces.Discrete(cmdp.n_actions)
         # Inverse-CDF sampling on precomputed cumulative sums is several times faster than
         # Generator.choice(p=...) per step, which matters for Monte-Carlo evaluation.
-        self._cumulative = np.cumsum(cmdp.transitions, axis=-1)
+        # A sparse model is sampled from its stored successors (no (S, A, S) array).
+        self._cumulative = None if cmdp.is_sparse else np.cumsum(cmdp.transitions, axis=-1)
         self._initial_cumulative = np.cumsum(cmdp.initial)
         self.state: int | None = None
         self.last_action: int | None = None
@@ -222,7 +224,13 @@ class TabularEnv(gym.Env[int, int]):
             raise ResetNeeded("call `reset()` before `step()`")
         a = self._check_action(action)
         s = self.state
-        s_next = self._sample(self._cumulative[s, a])
+        if self._cumulative is None:
+            matrix = self.cmdp.transition_matrix
+            row = s * self.cmdp.n_actions + a
+            begin, end = matrix.indptr[row], matrix.indptr[row + 1]
+            s_next = int(matrix.indices[begin + self._sample(np.cumsum(matrix.data[begin:end]))])
+        else:
+            s_next = self._sample(self._cumulative[s, a])
         self.state = s_next
         self.last_action = a
         reward = float(self.cmdp.rewards[s, a])

@@ -127,9 +127,7 @@ def _search(problem: Problem, bound: float, what: str) -> _Bracket:
         return _Bracket(None, free, 0.0, free.reward, 1, bound)
     least = greedy(problem, np.inf)
     if least.cost > bound + EXACT_SLACK:
-        raise InfeasibleBoundError(
-            f"no policy of the {what} meets the cost bound {bound!r}: the minimum "
-            f"achievable expected cost is {least.cost!r}", min_cost=least.cost, cost_bound=bound)
+        raise InfeasibleBoundError.below_minimum(what, least.cost, bound)
     # A least cost within EXACT_SLACK above ĉ still counts as meeting it: aim at that cost.
     bound = max(bound, least.cost)
     lo, hi = free, least
@@ -277,10 +275,12 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
     started = time.perf_counter()
     bound = cmdp.cost_bound if cost_bound is None else check_cost_bound(cost_bound)
     problem = Problem(np.asarray(cmdp.rewards), np.asarray(cmdp.costs), cmdp.horizon,
-                      initial=np.asarray(cmdp.initial), transitions=np.asarray(cmdp.transitions))
+                      initial=np.asarray(cmdp.initial),
+                      transitions=(cmdp.transition_matrix if cmdp.is_sparse
+                                   else np.asarray(cmdp.transitions)))
     bracket = _search(problem, bound, "CMDP")
     reward, cost = np.asarray(cmdp.rewards), np.asarray(cmdp.costs)
-    dense = cmdp.n_states ** 2 * cmdp.n_actions <= DENSE_EVALUATION
+    dense = cmdp.is_sparse or cmdp.n_states ** 2 * cmdp.n_actions <= DENSE_EVALUATION
     last = {}
 
     def exact_cost(m: _Mixture) -> float:  # keeps the evaluation of the mixture returned

@@ -321,7 +321,7 @@ class SafeWrapper(gym.Wrapper):
             self.counts.end_episode()
         self._done = done
         if done and self.monitor is not None:
-            self.monitor.check(self.counts.counts)
+            self.monitor.check(self.counts.matrix)
         if provider is not None:
             provider.observe(s, executed, r, cost, s_next, ended)
             if done:
@@ -485,9 +485,11 @@ class SafeWrapper(gym.Wrapper):
             raise StateMismatchError(f"the state belongs to a differently configured "
                                      f"shield: {differences}")
         counts = TransitionCounts.from_state_dict(state["counts"])
-        if counts.counts.shape != self.counts.counts.shape:
-            raise InvalidModelError(f"saved counts have shape {counts.counts.shape}, this "
-                                    f"wrapper {self.counts.counts.shape}")
+        saved_shape = (counts.n_states, counts.n_actions, counts.n_states)
+        shape = (self.counts.n_states, self.counts.n_actions, self.counts.n_states)
+        if saved_shape != shape:
+            raise InvalidModelError(f"saved counts have shape {saved_shape}, this "
+                                    f"wrapper {shape}")
         self.counts, self._xi = counts, None
         self.statistics = ShieldStatistics(**state["statistics"])
         self.rng.bit_generator.state = state["rng"]

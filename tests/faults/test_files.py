@@ -231,7 +231,7 @@ def test_every_flipped_bit_of_a_stored_state_is_detected(tmp_path: Path, kind: s
 
 
 def test_shield_save_with_two_flipped_bits_is_refused(tmp_path: Path) -> None:
-    """Before: two flipped high bits of the counts of (x = 0, b) → (1, 0) loaded silently; the
+    """Before: two flipped high bits of the counts of (x = 0, a) → (1, 0) loaded silently; the
     shield then believed y = 1 almost never follows and certified "a at (1, 1) w.p. 0.2",
     whose true cost 0.18 exceeds ĉ = 0.1."""
     wrapper, env = _factored_shield()
@@ -244,13 +244,15 @@ def test_shield_save_with_two_flipped_bits_is_refused(tmp_path: Path) -> None:
     risky[:, 3] = (0.2, 0.8)  # state (x = 1, y = 1): action a (cost 1) w.p. 0.2
     assert evaluate(cmdp, risky).cost == pytest.approx(0.18)
     assert not wrapper.certify(risky).certified
-    # Make the counts (x = 0, y, b) → (x = 1, y = 0) huge: two bits, one per y.
-    counts = wrapper.counts.counts
+    # Make the counts (x = 0, y, a) → (x = 1, y = 0) huge: two bits, one per y.
+    # The counts are saved as their observed entries (rows s·A + a, cols s', values).
+    state = wrapper.counts.state_dict()
     data = path.read_bytes()
-    start = data.find(counts.tobytes())
+    start = data.find(state["values"].tobytes())
     assert start > 0
+    keys = (state["rows"] * cmdp.n_states + state["cols"]).tolist()
     for s in (0, 1):
-        index = np.ravel_multi_index((s, 1, 2), counts.shape)
+        index = keys.index((s * cmdp.n_actions + 0) * cmdp.n_states + 2)
         _flip(path, start + 8 * index + 5, 0)  # + 2**40
     restored, _ = _factored_shield()
     with pytest.raises(DamagedFileError, match="checksum"):
