@@ -22,8 +22,9 @@ the setup: the setup-only peak is printed per row).
 Rows: FrozenLake-v1 4x4 and 8x8 (:mod:`examples.setups`, holes and goal merged) and
 CliffWalking-v1 4x12 (cost 1 per step into the cliff, :mod:`examples.custom_env`, identity
 abstraction) at H = 20, 50, 100; Taxi-v4 (position abstraction, 25 abstract states) at
-H = 50 and 200; random sparse CMDPs with S = 1000 and 3000, A = 4, about 5 successors per
-pair, H = 100, abstracted by blocks of 10 ground states (valid by construction).
+H = 50 and 200; random sparse CMDPs with S = 1000, 3000 and 10,000, A = 4, about 5
+successors per pair, H = 100, abstracted by blocks of 10 ground states (valid by
+construction), built as sparse matrices (target at S = 10,000: peak memory < 2 GB).
 
     python benchmarks/scale.py                      # every row
     python benchmarks/scale.py --rows taxi:200,random:3000 --calls certify,alwayssafe
@@ -32,6 +33,7 @@ pair, H = 100, abstracted by blocks of 10 ground states (valid by construction).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -50,11 +52,13 @@ CALLS = ("lp1", "alwayssafe", "optcmdp", "certify", "wrapper", "lp1-highs", "lp4
 #: The DP call each LP call is compared with.
 LP_OF = {"lp1-highs": "lp1", "lp4-highs": "alwayssafe"}
 ROWS = tuple(f"{env}:{h}" for env in ("frozenlake4x4", "frozenlake8x8", "cliff")
-             for h in (20, 50, 100)) + ("taxi:50", "taxi:200", "random:1000", "random:3000")
+             for h in (20, 50, 100)) + ("taxi:50", "taxi:200", "random:1000", "random:3000",
+                                            "random:10000")
 #: Targets (seconds) per (row, call).
 TARGETS = {("frozenlake8x8:100", "alwayssafe"): 0.5, ("frozenlake8x8:100", "lp1"): 0.05,
            ("taxi:200", "wrapper"): 1.0, ("taxi:200", "alwayssafe"): 2.0,
-           ("taxi:200", "certify"): 0.05}
+           ("taxi:200", "certify"): 0.05, ("random:10000", "certify"): 1.0,
+           ("random:10000", "alwayssafe"): 10.0}
 
 
 @dataclass
@@ -74,7 +78,8 @@ class Row:
 
 def random_sparse(n_states: int, horizon: int, seed: int = 0, block: int = 10,
                   n_actions: int = 4):
-    """A random CMDP with about 5 successors per pair and a valid block abstraction.
+    """A random CMDP with about 5 successors per pair and a valid block abstraction, built
+    as an (S·A, S) sparse matrix (no (S, A, S) array: S = 10,000 would take 3.2 GB).
 
     The abstract model comes first: each abstract (s̄, a) reaches 2 random blocks (the last
     block is absorbing, zero cost, reached rarely); each ground (s, a) splits each successor
@@ -102,24 +107,34 @@ def random_sparse(n_states: int, horizon: int, seed: int = 0, block: int = 10,
     pbar[end, :, end] = 1.0
     cbar = np.where(rng.random((n_abs, n_actions)) < 0.5, rng.random((n_abs, n_actions)), 0.0)
     cbar[end] = 0.0
-    p = np.zeros((n_states, n_actions, n_states))
-    s_idx, a_idx = np.indices((n_states, n_actions))
+    n_rows = n_states * n_actions
+    row_of = np.arange(n_rows).reshape(n_states, n_actions)
+    rows, cols, vals = [], [], []
     for k in range(2):
         blocks = succ[phi][..., k]
         share = (mass[..., k] * (1 - leak))[phi]
         members = blocks[..., None] * block + np.stack(
-            [rng.permutation(block)[:3] for _ in range(n_states * n_actions)]
+            [rng.permutation(block)[:3] for _ in range(n_rows)]
         ).reshape(n_states, n_actions, 3)
         weights = rng.dirichlet(np.ones(3), size=(n_states, n_actions))
         weights[..., 2] *= rng.random((n_states, n_actions)) < 0.5  # 2 or 3 members
         weights /= weights.sum(axis=-1, keepdims=True)
         for j in range(3):
-            np.add.at(p, (s_idx, a_idx, members[..., j]), share * weights[..., j])
+            rows.append(row_of.ravel())
+            cols.append(members[..., j].ravel())
+            vals.append((share * weights[..., j]).ravel())
     ends = end * block + rng.integers(0, block, size=(n_states, n_actions))
-    np.add.at(p, (s_idx, a_idx, ends), leak[phi])
+    rows.append(row_of.ravel())
+    cols.append(ends.ravel())
+    vals.append(leak[phi].ravel())
     dead = np.flatnonzero(phi == end)
-    p[dead] = 0.0
-    p[dead, :, dead] = 1.0
+    live = ~np.isin(np.concatenate(rows), row_of[dead].ravel())
+    dead_rows = row_of[dead].ravel()
+    p = sp.csr_matrix(
+        (np.concatenate([np.concatenate(vals)[live], np.ones(dead_rows.size)]),
+         (np.concatenate([np.concatenate(rows)[live], dead_rows]),
+          np.concatenate([np.concatenate(cols)[live], np.repeat(dead, n_actions)]))),
+        shape=(n_rows, n_states))  # duplicates are summed
     rewards = rng.random((n_states, n_actions))
     rewards[dead] = 0.0
     mu_bar = np.zeros(n_abs)
@@ -128,11 +143,10 @@ def random_sparse(n_states: int, horizon: int, seed: int = 0, block: int = 10,
     initial = mu_bar[phi] / block
     costs = cbar[phi]
     # The reward-optimal policy's cost, by backward induction on the sparse model.
-    flat = sp.csr_matrix(p.reshape(-1, n_states))
     value, cost = np.zeros(n_states), np.zeros(n_states)
     for _ in range(horizon):
-        q_r = rewards + (flat @ value).reshape(n_states, n_actions)
-        q_c = costs + (flat @ cost).reshape(n_states, n_actions)
+        q_r = rewards + (p @ value).reshape(n_states, n_actions)
+        q_c = costs + (p @ cost).reshape(n_states, n_actions)
         best = np.argmax(q_r, axis=1)
         value, cost = q_r[np.arange(n_states), best], q_c[np.arange(n_states), best]
     terminal = np.zeros(n_abs, dtype=bool)
@@ -147,18 +161,23 @@ def random_sparse(n_states: int, horizon: int, seed: int = 0, block: int = 10,
 
 
 def random_counts(cmdp, episodes: int, seed: int):
-    """Counts of ``episodes`` uniformly random episodes on the true model."""
+    """Counts of ``episodes`` uniformly random episodes on the true model (sampled from its
+    stored successors: no dense model is built)."""
     import safe_shield as ss
 
     rng = np.random.default_rng(seed)
     counts = ss.TransitionCounts(cmdp.n_states, cmdp.n_actions)
-    cumulative = np.cumsum(cmdp.transitions, axis=-1)
+    matrix = cmdp.transition_matrix
     for _ in range(episodes):
         s = int(rng.choice(cmdp.n_states, p=cmdp.initial))
         for _ in range(cmdp.horizon):
             a = int(rng.integers(cmdp.n_actions))
-            nxt = int(min(np.searchsorted(cumulative[s, a], rng.random(), side="right"),
-                          cmdp.n_states - 1))
+            row = s * cmdp.n_actions + a
+            begin, stop = matrix.indptr[row], matrix.indptr[row + 1]
+            cumulative = np.cumsum(matrix.data[begin:stop])
+            at = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1],
+                                         side="right")), stop - begin - 1)
+            nxt = int(matrix.indices[begin + at])
             counts.update(s, a, float(cmdp.rewards[s, a]), float(cmdp.costs[s, a]), nxt,
                           bool(cmdp.terminal[nxt]))
             s = nxt
@@ -255,8 +274,13 @@ def run_call(row: Row, call: str) -> dict:
         # The call's own peak allocation, on a fresh copy of Ξ (a set remembers its
         # tightening); tracemalloc slows allocations, so this is a second, untimed run.
         c = row.confidence
-        confidence = ss.ConfidenceSet(c.lower, c.upper, estimate=c.estimate, reward=c.reward,
-                                      cost=c.cost, terminal=c.terminal)
+        if c.table is not None:  # a set stored by support: a fresh copy of its table
+            confidence = ss.ConfidenceSet.from_table(
+                dataclasses.replace(c.table), reward=c.reward, cost=c.cost,
+                terminal=c.terminal, validate=False)
+        else:
+            confidence = ss.ConfidenceSet(c.lower, c.upper, estimate=c.estimate,
+                                          reward=c.reward, cost=c.cost, terminal=c.terminal)
         tracemalloc.start()
         calls[call]()
         traced = tracemalloc.get_traced_memory()[1] / 2**20
