@@ -75,8 +75,9 @@ def check_nonnegative(name: str, arr: np.ndarray, *,
 
 
 def check_distributions(name: str, arr: np.ndarray, *,
-                        error: ErrorType = InvalidModelError) -> None:
-    """Raise unless every row along the last axis is a probability distribution."""
+                        error: ErrorType = InvalidModelError) -> np.ndarray:
+    """Raise unless every row along the last axis is a probability distribution; return the
+    row sums (for :func:`normalised`)."""
     check_nonnegative(name, arr, error=error)
     sums = arr.sum(axis=-1)
     bad = np.abs(sums - 1.0) > PROBABILITY_ATOL
@@ -86,6 +87,7 @@ def check_distributions(name: str, arr: np.ndarray, *,
             f"`{name}`{list(idx)} sums to {float(sums[idx])!r}, not 1 "
             f"(tolerance {PROBABILITY_ATOL})"
         )
+    return sums
 
 
 def check_positive_int(name: str, value: object, *,
@@ -119,14 +121,17 @@ def check_cost_bound(value: object) -> float:
     return check_number("cost_bound", value, nonnegative=True)
 
 
-def normalised(arr: np.ndarray) -> np.ndarray:
+def normalised(arr: np.ndarray, sums: np.ndarray | None = None) -> np.ndarray:
     """Rows along the last axis divided by their sums (validated distributions only).
 
     A row accepted within PROBABILITY_ATOL of 1 is a distribution up to rounding; dividing
     makes the table that is evaluated the one that is sampled, so the tolerance never becomes
-    slack against ĉ. Rows summing to exactly 1 are unchanged.
+    slack against ĉ. Rows summing to exactly 1 are unchanged. ``sums`` are the row sums
+    if already known (as :func:`check_distributions` returns them).
     """
-    sums = arr.sum(axis=-1, keepdims=True)
+    sums = arr.sum(axis=-1, keepdims=True) if sums is None else sums[..., None]
+    if np.all(sums == 1.0):
+        return arr.copy()
     return np.where(sums == 1.0, arr, arr / sums)
 
 

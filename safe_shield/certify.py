@@ -252,24 +252,42 @@ class _Explicit:
                             - k[:, None]),
                    size + width - k, covered, (np.arange(pair.size) * width)[:, None])
 
+    def _constants(self) -> dict[str, np.ndarray]:
+        """What the one-successor fill reuses at every order (built on first use)."""
+        constants = self.__dict__.get("_k1")
+        if constants is None:
+            rest = self.end_rank - 1  # rest successors of the pair
+            room = self.room[:, 0]
+            constants = {
+                "lower": self.lower[:, 0], "room": room, "rest": rest,
+                "u": self.rest_room[:, None],
+                "left": np.stack([self.remaining, self.remaining - room], axis=1),
+                "limit": np.stack([rest, rest], axis=1),
+                "start": np.stack([self.first, self.first + 1], axis=1),
+                "stop": self.first[:, None] + np.array([0, 1]),
+            }
+            object.__setattr__(self, "_k1", constants)
+        return constants
+
     def fill(self, position: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
         """(cols, mass) of the explicit successors in fill order and the runs of rest
         successors (start, stop, part), for the successors' ``position`` in the order."""
         ranks = position[self.rank_cols] + self.rank_shift
         u, rem, first = self.rest_room, self.remaining, self.first
         if self.covered is not None:  # one explicit successor per pair: two runs
+            c = self._constants()
             r = ranks[:, 0]
-            mass = (self.lower[:, 0] + _clip(rem - u * r, 0.0, self.room[:, 0]))[:, None]
-            rest = self.end_rank - 1  # rest successors of the pair
+            mass = (c["lower"] + _clip(rem - u * r, 0.0, c["room"]))[:, None]
             full = np.empty((r.size, 2), dtype=np.int64)
             np.minimum(self.covered[:, 0], r, out=full[:, 0])
-            np.minimum(np.maximum(self.covered[:, 1], r), rest, out=full[:, 1])
-            left = np.stack([rem, rem - self.room[:, 0]], axis=1)
-            part = _clip(left - u[:, None] * full, 0.0, u[:, None])
-            part *= full < np.stack([r, rest], axis=1)
-            start = np.stack([first, first + 1 + r], axis=1)
-            stop = full + first[:, None]
-            stop[:, 1] += 1
+            np.minimum(np.maximum(self.covered[:, 1], r), c["rest"], out=full[:, 1])
+            part = _clip(c["left"] - c["u"] * full, 0.0, c["u"])
+            limit = c["limit"].copy()
+            limit[:, 0] = r
+            part *= full < limit
+            start = c["start"].copy()
+            start[:, 1] += r
+            stop = full + c["stop"]
             return self.cols, mass, start, stop, part
         # ranks are distinct within a block: sort each row (a flat take is the fast gather)
         by_rank = np.argsort(ranks, axis=1) + self.flat

@@ -27,8 +27,8 @@ def as_time_dependent(policy: np.ndarray, horizon: int, n_states: int,
     if arr.shape == (n_states, n_actions):
         arr = np.broadcast_to(arr, expected)
     arr = as_array("policy", arr, expected, error=InvalidPolicyError)
-    check_distributions("policy", arr, error=InvalidPolicyError)
-    arr = normalised(arr)
+    sums = check_distributions("policy", arr, error=InvalidPolicyError)
+    arr = normalised(arr, sums)
     arr.setflags(write=False)
     return arr
 

@@ -224,15 +224,15 @@ class BoxTable:
         listed = np.bincount(entry_pair, minlength=n_pairs)
         n_rest = sizes[pair_block] - listed
         lo_e, up_e = self.entry_lower, self.entry_upper
-        l, u = rest_l[pair_row], rest_u[pair_row]
-        sum_lower = _fsum(entry_pair, lo_e, n_pairs) + l * n_rest
-        sum_upper = _fsum(entry_pair, up_e, n_pairs) + u * n_rest
+        lo_r, up_r = rest_l[pair_row], rest_u[pair_row]
+        sum_lower = _fsum(entry_pair, lo_e, n_pairs) + lo_r * n_rest
+        sum_upper = _fsum(entry_pair, up_e, n_pairs) + up_r * n_rest
         live = live_row[pair_row]
         broken = live & ((sum_lower > mass + BOX_ATOL) | (sum_upper < mass - BOX_ATOL))
         if broken.any():  # the data contradict P̄ there: keep only the block's sum
             e_broken = broken[entry_pair]
             lo_e, up_e = np.where(e_broken, 0.0, lo_e), np.where(e_broken, 1.0, up_e)
-            l, u = np.where(broken, 0.0, l), np.where(broken, 1.0, u)
+            lo_r, up_r = np.where(broken, 0.0, lo_r), np.where(broken, 1.0, up_r)
             sum_lower = np.where(broken, 0.0, sum_lower)
             sum_upper = np.where(broken, sizes[pair_block].astype(np.float64), sum_upper)
 
@@ -245,7 +245,7 @@ class BoxTable:
 
         e_lo, e_up = tighten(lo_e, up_e, mass[entry_pair], sum_lower[entry_pair],
                              sum_upper[entry_pair])
-        p_lo, p_up = tighten(l, u, mass, sum_lower, sum_upper)
+        p_lo, p_up = tighten(lo_r, up_r, mass, sum_lower, sum_upper)
         dead = ~live_row[self.entry_row]  # pinned rows stay as they are
         e_lo[dead], e_up[dead] = self.entry_lower[dead], self.entry_upper[dead]
         p_lo[~live], p_up[~live] = rest_l[pair_row][~live], rest_u[pair_row][~live]
