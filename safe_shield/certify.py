@@ -33,7 +33,7 @@ from .lp import lp5
 from .policy import as_time_dependent
 from .tolerances import EXACT_SLACK
 
-__all__ = ["METHODS", "Certificate", "robust_cost", "worst_case_cost"]
+__all__ = ["METHODS", "Certificate", "robust_cost", "robust_recursion", "worst_case_cost"]
 
 #: Interchangeable ways to answer LP5.
 METHODS = ("recursion", "lp", "highs")

@@ -34,6 +34,7 @@ from .tolerances import BOX_ATOL, PROBABILITY_ATOL
 
 if TYPE_CHECKING:
     from .abstraction import AbstractSafetyModel
+    from .certify import SparseBoxes
 
 __all__ = ["ConfidenceSet", "TransitionCounts"]
 
@@ -238,7 +239,7 @@ class ConfidenceSet:
             return cached[1]
         import weakref
 
-        if self.table is not None and self.table.n_groups == 1:
+        if self.table is not None and not self.table.tight:
             table = self.table.tightened(model.phi, np.asarray(model.transitions),
                                          self.terminal)
             tight = object.__new__(ConfidenceSet)
@@ -304,24 +305,28 @@ class ConfidenceSet:
         return tight
 
     def fill_boxes(self, phi: np.ndarray | None = None,
-                   block_mass: np.ndarray | None = None):  # -> (SparseBoxes, groups)
+                   block_mass: np.ndarray | None = None) -> tuple[SparseBoxes, np.ndarray]:
         """The certifier's store of these boxes and the block of each successor.
 
         Without ``phi`` one block (Σ p = 1); with ``phi`` (S,) and ``block_mass`` (S, A, S̄)
         each block's mass is fixed (a set from :meth:`within_abstraction`). A set stored by
-        its support brings its own blocks and masses.
+        its support brings its own blocks and masses (``phi`` then only says that blocks are
+        wanted: a tightened table has them, one from counts has not; ``block_mass`` is not
+        read).
         """
         from .certify import SparseBoxes, block_sums
 
         n_s, n_a = self.n_states, self.n_actions
-        if self.table is not None:
+        # A table's blocks are the ones it was built with: one for a set from counts, the
+        # abstraction's for a tightened one. Asked otherwise, the dense boxes are filled.
+        if self.table is not None and self.table.tight == (phi is not None):
             return self.table.boxes(), self.table.groups
         cached = self.__dict__.get("_fill_boxes")
         if cached is not None and cached[0] is phi:
             return cached[1]
         lower2 = np.asarray(self.lower).reshape(n_s * n_a, n_s)
         upper2 = np.asarray(self.upper).reshape(n_s * n_a, n_s)
-        if block_mass is None:
+        if phi is None:
             group = np.zeros(n_s, dtype=np.int64)
             remaining = (1.0 - lower2.sum(axis=-1))[:, None]  # one block
         else:
@@ -368,7 +373,7 @@ def _stats(reward: object, cost: object, n_s: int, n_a: int,
 def _pin(table: BoxTable, terminal: np.ndarray) -> BoxTable:
     """``table`` with the rows of ``terminal`` states pinned to their self-loop (one block)."""
     n_a = table.n_actions
-    if table.n_groups != 1:
+    if table.tight or table.n_groups != 1:
         raise ValueError("terminal rows are pinned before a set is tightened")
     dead_rows = np.flatnonzero(np.repeat(terminal, n_a))
     keep = ~np.isin(table.entry_row, dead_rows)

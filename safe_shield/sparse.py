@@ -17,11 +17,15 @@ when asked for (:meth:`BoxTable.dense`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
 from .tolerances import BOX_ATOL
+
+if TYPE_CHECKING:
+    from .certify import SparseBoxes
 
 __all__ = ["BoxTable"]
 
@@ -48,7 +52,8 @@ class BoxTable:
     - (row, block) pairs (P,), sorted by (row, block): ``pair_row``, ``pair_group``, the rest
       box ``pair_lower``, ``pair_upper`` of the block's unlisted successors, the block's total
       mass ``pair_mass`` (1 with one block; P̄(b|φ(s), a) when tightened) and the rest's
-      ``pair_estimate`` (or None). Every listed successor lies in a listed pair.
+      ``pair_estimate`` (or None). Every listed successor lies in a listed pair;
+    - ``tight``: the blocks are those of :meth:`tightened` (one block otherwise).
 
     With the estimates None the estimate is the index-order fill of the boxes (as
     ``ConfidenceSet`` fills one it is not given), built densely on request.
@@ -69,6 +74,7 @@ class BoxTable:
     pair_upper: np.ndarray
     pair_mass: np.ndarray
     pair_estimate: np.ndarray | None
+    tight: bool = False  # the blocks are an abstraction's, each with its known mass
 
     @property
     def n_rows(self) -> int:
@@ -125,8 +131,9 @@ class BoxTable:
 
     # -- the certifier's and the planners' form ----------------------------------------
 
-    def boxes(self):  # -> SparseBoxes (imported late: certify imports this package's sets)
-        """The greedy-fill store of these boxes (:class:`~safe_shield.certify.SparseBoxes`)."""
+    def boxes(self) -> SparseBoxes:
+        """The greedy-fill store of these boxes (:class:`~safe_shield.certify.SparseBoxes`;
+        imported late, since the certifier imports the confidence sets), built once."""
         cached = self.__dict__.get("_boxes")
         if cached is None:
             from .certify import SparseBoxes
@@ -138,7 +145,7 @@ class BoxTable:
             object.__setattr__(self, "_boxes", cached)
         return cached
 
-    def split(self):
+    def split(self) -> tuple[sp.csr_matrix | None, np.ndarray, SparseBoxes | None]:
         """What a planner fixes and what it sorts: ``(fixed, columns, boxes)``.
 
         A successor alone in its block gets its block's mass clipped to its box whatever the
@@ -195,7 +202,7 @@ class BoxTable:
         row is [0, 0] (its mass is 0). Same arithmetic per successor as the dense
         computation, with Σ_b over a block's rest successors as (count × rest bound).
         """
-        if self.n_groups != 1:
+        if self.tight or self.n_groups != 1:
             raise ValueError("only a set with one block (not yet tightened) is tightened")
         n_s, n_a, n_rows = self.n_states, self.n_actions, self.n_rows
         phi = np.asarray(phi, dtype=np.int64)
@@ -250,7 +257,7 @@ class BoxTable:
         e_lo[dead], e_up[dead] = self.entry_lower[dead], self.entry_upper[dead]
         p_lo[~live], p_up[~live] = rest_l[pair_row][~live], rest_u[pair_row][~live]
         return BoxTable(n_s, n_a, phi, n_abstract, self.entry_row, self.entry_col, e_lo, e_up,
-                        None, pair_row, pair_block, p_lo, p_up, mass, None)
+                        None, pair_row, pair_block, p_lo, p_up, mass, None, tight=True)
 
 
 def csr_rows(matrix: sp.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -179,6 +179,12 @@ def test_certificates_equal_the_dense_path_and_lp5(inst, preset, tighten, known_
                                                      abs=1e-12)
         lp = worst_case_cost(policy, cs, model, "highs", initial=initial, tighten=tighten)
         assert mine.worst_case_cost == pytest.approx(lp.worst_case_cost, abs=1e-6)
+        # A tightened set certified without the sums: its boxes alone, as the dense one.
+        loose = worst_case_cost(policy, fresh.within_abstraction(model), model, initial=initial)
+        reference = worst_case_cost(policy, dense_copy(cs).within_abstraction(model), model,
+                                    initial=initial)
+        assert loose.worst_case_cost == pytest.approx(reference.worst_case_cost, rel=1e-12,
+                                                      abs=1e-12)
 
     both_stores(check)
 

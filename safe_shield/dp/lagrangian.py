@@ -302,7 +302,7 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
 def _box_problem(reward: np.ndarray, cost: np.ndarray, horizon: int, box: ConfidenceSet,
                  **start: np.ndarray | None) -> Problem:
     """A one-block fill over the boxes of ``box``: remaining mass 1 − Σ lower."""
-    if box.table is not None:
+    if box.table is not None and not box.table.tight:  # by support, one block
         return Problem(reward, cost, horizon, table=box.table, **start)
     lower = np.asarray(box.lower)
     return Problem(reward, cost, horizon, lower=lower, upper=np.asarray(box.upper),
@@ -405,7 +405,7 @@ def solve_lp4_tight_dp(confidence: ConfidenceSet, model: AbstractSafetyModel,
         start = {"initial": mu}
     tight = confidence.within_abstraction(model)
     reward, cost = np.asarray(confidence.reward), np.asarray(model.ground_costs)
-    if tight.table is not None:  # by support: no (S, A, S) array
+    if tight.table is not None and tight.table.tight:  # by support: no (S, A, S) array
         problem = Problem(reward, cost, model.horizon, table=tight.table, **start)
     else:
         lower = np.asarray(tight.lower)
