@@ -252,6 +252,15 @@ class _Explicit:
                             - k[:, None]),
                    size + width - k, covered, (np.arange(pair.size) * width)[:, None])
 
+    def run_pairs(self, runs: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pair and rest room of each of the ``runs`` runs per pair, flattened (built
+        once: they do not depend on the order)."""
+        cached = self.__dict__.get("_run_pairs")
+        if cached is None or cached[0] != runs:
+            cached = (runs, np.repeat(self.pair, runs), np.repeat(self.rest_room, runs))
+            object.__setattr__(self, "_run_pairs", cached)
+        return cached[1], cached[2]
+
     def _constants(self) -> dict[str, np.ndarray]:
         """What the one-successor fill reuses at every order (built on first use)."""
         constants = self.__dict__.get("_k1")
@@ -574,8 +583,8 @@ class SparseBoxes:
         for group in self.explicit:
             cols, mass, start, stop, part = group.fill(position, n)
             filled.append((group, cols, mass))
-            runs.append((np.repeat(group.pair, start.shape[1]), start.ravel(), stop.ravel(),
-                         np.repeat(group.rest_room, start.shape[1]), part.ravel()))
+            pair, room = group.run_pairs(start.shape[1])
+            runs.append((pair, start.ravel(), stop.ravel(), room, part.ravel()))
         if runs:
             pair, start, stop, room, part = (runs[0] if len(runs) == 1 else (
                 np.concatenate(x) for x in zip(*runs, strict=True)))
