@@ -16,6 +16,7 @@ __all__ = [
     "check_nonnegative",
     "check_number",
     "check_positive_int",
+    "check_shape_finite",
     "normalised",
 ]
 
@@ -56,13 +57,19 @@ def as_array(name: str, value: object, shape: tuple[int, ...], *,
              error: ErrorType = InvalidModelError) -> np.ndarray:
     """Return ``value`` as a finite float64 copy of ``shape``, or raise naming ``name``."""
     arr = as_real_array(name, value, error=error, expected=str(shape))
+    check_shape_finite(name, arr, shape, error=error)
+    return arr
+
+
+def check_shape_finite(name: str, arr: np.ndarray, shape: tuple[int, ...], *,
+                       error: ErrorType = InvalidModelError) -> None:
+    """Raise unless the float array ``arr`` has ``shape`` and only finite entries."""
     if arr.shape != shape:
         raise error(f"`{name}` must have shape {shape}, got {arr.shape}")
     bad = ~np.isfinite(arr)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise error(f"`{name}`{list(idx)} is not finite: {float(arr[idx])}")
-    return arr
 
 
 def check_nonnegative(name: str, arr: np.ndarray, *,

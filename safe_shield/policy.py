@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_array, as_real_array, check_distributions, normalised
+from ._validation import as_real_array, check_distributions, check_shape_finite, normalised
 from .errors import InvalidPolicyError
 from .tolerances import OCCUPANCY_ATOL
 
@@ -25,8 +25,8 @@ def as_time_dependent(policy: np.ndarray, horizon: int, n_states: int,
     expected = (horizon, n_states, n_actions)
     arr = as_real_array("policy", policy, error=InvalidPolicyError, expected=str(expected))
     if arr.shape == (n_states, n_actions):
-        arr = np.broadcast_to(arr, expected)
-    arr = as_array("policy", arr, expected, error=InvalidPolicyError)
+        arr = np.array(np.broadcast_to(arr, expected))
+    check_shape_finite("policy", arr, expected, error=InvalidPolicyError)  # arr is a copy
     sums = check_distributions("policy", arr, error=InvalidPolicyError)
     arr = normalised(arr, sums)
     arr.setflags(write=False)
