@@ -430,3 +430,23 @@ def test_a_fresh_table_copy_shares_nothing_cached():
     copy = ConfidenceSet.from_table(dataclasses.replace(cs.table), reward=cs.reward,
                                     cost=cs.cost)
     assert copy.table.boxes() is not boxes
+
+
+def test_env_on_a_sparse_model_samples_its_rows():
+    """Successor frequencies of a sparse model's env match P (4σ of the binomial)."""
+    from safe_shield_envs.base import TabularEnv
+
+    cmdp, _ = large_model(200, horizon=3)
+    env = TabularEnv(cmdp)
+    env.reset(seed=0)
+    row = 7 * cmdp.n_actions + 1
+    draws = 4000
+    seen = np.zeros(cmdp.n_states)
+    for _ in range(draws):
+        env.state = 7
+        s_next, *_ = env.step(1)
+        seen[s_next] += 1
+    p = cmdp.transition_matrix[row].toarray().ravel()
+    assert np.all(seen[p == 0] == 0)
+    sigma = np.sqrt(draws * p * (1 - p))
+    assert np.all(np.abs(seen - draws * p) <= 4 * sigma + 1e-9)
