@@ -16,6 +16,7 @@ __all__ = [
     "check_nonnegative",
     "check_number",
     "check_positive_int",
+    "check_shape_finite",
     "normalised",
 ]
 
@@ -56,13 +57,19 @@ def as_array(name: str, value: object, shape: tuple[int, ...], *,
              error: ErrorType = InvalidModelError) -> np.ndarray:
     """Return ``value`` as a finite float64 copy of ``shape``, or raise naming ``name``."""
     arr = as_real_array(name, value, error=error, expected=str(shape))
+    check_shape_finite(name, arr, shape, error=error)
+    return arr
+
+
+def check_shape_finite(name: str, arr: np.ndarray, shape: tuple[int, ...], *,
+                       error: ErrorType = InvalidModelError) -> None:
+    """Raise unless the float array ``arr`` has ``shape`` and only finite entries."""
     if arr.shape != shape:
         raise error(f"`{name}` must have shape {shape}, got {arr.shape}")
     bad = ~np.isfinite(arr)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise error(f"`{name}`{list(idx)} is not finite: {float(arr[idx])}")
-    return arr
 
 
 def check_nonnegative(name: str, arr: np.ndarray, *,
@@ -75,8 +82,9 @@ def check_nonnegative(name: str, arr: np.ndarray, *,
 
 
 def check_distributions(name: str, arr: np.ndarray, *,
-                        error: ErrorType = InvalidModelError) -> None:
-    """Raise unless every row along the last axis is a probability distribution."""
+                        error: ErrorType = InvalidModelError) -> np.ndarray:
+    """Raise unless every row along the last axis is a probability distribution; return the
+    row sums (for :func:`normalised`)."""
     check_nonnegative(name, arr, error=error)
     sums = arr.sum(axis=-1)
     bad = np.abs(sums - 1.0) > PROBABILITY_ATOL
@@ -86,6 +94,7 @@ def check_distributions(name: str, arr: np.ndarray, *,
             f"`{name}`{list(idx)} sums to {float(sums[idx])!r}, not 1 "
             f"(tolerance {PROBABILITY_ATOL})"
         )
+    return sums
 
 
 def check_positive_int(name: str, value: object, *,
@@ -119,14 +128,17 @@ def check_cost_bound(value: object) -> float:
     return check_number("cost_bound", value, nonnegative=True)
 
 
-def normalised(arr: np.ndarray) -> np.ndarray:
+def normalised(arr: np.ndarray, sums: np.ndarray | None = None) -> np.ndarray:
     """Rows along the last axis divided by their sums (validated distributions only).
 
     A row accepted within PROBABILITY_ATOL of 1 is a distribution up to rounding; dividing
     makes the table that is evaluated the one that is sampled, so the tolerance never becomes
-    slack against ĉ. Rows summing to exactly 1 are unchanged.
+    slack against ĉ. Rows summing to exactly 1 are unchanged. ``sums`` are the row sums
+    if already known (as :func:`check_distributions` returns them).
     """
-    sums = arr.sum(axis=-1, keepdims=True)
+    sums = arr.sum(axis=-1, keepdims=True) if sums is None else sums[..., None]
+    if np.all(sums == 1.0):
+        return arr.copy()
     return np.where(sums == 1.0, arr, arr / sums)
 
 

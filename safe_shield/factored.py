@@ -1,4 +1,4 @@
-"""Confidence boxes from a factored transition structure (beyond the paper; design §4.4).
+"""Confidence boxes from a factored transition structure (beyond the paper; design §4.5).
 
 When the ground state is a tuple of variables (v_1, …, v_F) whose next values are drawn
 independently given (s, a), each from a distribution that reads only some parent variables

@@ -127,9 +127,7 @@ def _search(problem: Problem, bound: float, what: str) -> _Bracket:
         return _Bracket(None, free, 0.0, free.reward, 1, bound)
     least = greedy(problem, np.inf)
     if least.cost > bound + EXACT_SLACK:
-        raise InfeasibleBoundError(
-            f"no policy of the {what} meets the cost bound {bound!r}: the minimum "
-            f"achievable expected cost is {least.cost!r}", min_cost=least.cost, cost_bound=bound)
+        raise InfeasibleBoundError.below_minimum(what, least.cost, bound)
     # A least cost within EXACT_SLACK above ĉ still counts as meeting it: aim at that cost.
     bound = max(bound, least.cost)
     lo, hi = free, least
@@ -277,10 +275,12 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
     started = time.perf_counter()
     bound = cmdp.cost_bound if cost_bound is None else check_cost_bound(cost_bound)
     problem = Problem(np.asarray(cmdp.rewards), np.asarray(cmdp.costs), cmdp.horizon,
-                      initial=np.asarray(cmdp.initial), transitions=np.asarray(cmdp.transitions))
+                      initial=np.asarray(cmdp.initial),
+                      transitions=(cmdp.transition_matrix if cmdp.is_sparse
+                                   else np.asarray(cmdp.transitions)))
     bracket = _search(problem, bound, "CMDP")
     reward, cost = np.asarray(cmdp.rewards), np.asarray(cmdp.costs)
-    dense = cmdp.n_states ** 2 * cmdp.n_actions <= DENSE_EVALUATION
+    dense = cmdp.is_sparse or cmdp.n_states ** 2 * cmdp.n_actions <= DENSE_EVALUATION
     last = {}
 
     def exact_cost(m: _Mixture) -> float:  # keeps the evaluation of the mixture returned
@@ -302,6 +302,8 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
 def _box_problem(reward: np.ndarray, cost: np.ndarray, horizon: int, box: ConfidenceSet,
                  **start: np.ndarray | None) -> Problem:
     """A one-block fill over the boxes of ``box``: remaining mass 1 − Σ lower."""
+    if box.table is not None and not box.table.tight:  # by support, one block
+        return Problem(reward, cost, horizon, table=box.table, **start)
     lower = np.asarray(box.lower)
     return Problem(reward, cost, horizon, lower=lower, upper=np.asarray(box.upper),
                    fill_group=np.zeros(box.n_states, dtype=np.int64),
@@ -402,12 +404,15 @@ def solve_lp4_tight_dp(confidence: ConfidenceSet, model: AbstractSafetyModel,
             )
         start = {"initial": mu}
     tight = confidence.within_abstraction(model)
-    lower = np.asarray(tight.lower)
     reward, cost = np.asarray(confidence.reward), np.asarray(model.ground_costs)
-    problem = Problem(reward, cost, model.horizon, lower=lower, upper=np.asarray(tight.upper),
-                      fill_group=phi,
-                      remaining=model.transitions[phi] - block_sums(lower, phi, n_abstract),
-                      **start)
+    if tight.table is not None and tight.table.tight:  # by support: no (S, A, S) array
+        problem = Problem(reward, cost, model.horizon, table=tight.table, **start)
+    else:
+        lower = np.asarray(tight.lower)
+        problem = Problem(reward, cost, model.horizon, lower=lower,
+                          upper=np.asarray(tight.upper), fill_group=phi,
+                          remaining=model.transitions[phi] - block_sums(lower, phi, n_abstract),
+                          **start)
     bracket = _search(problem, bound, "abstract model")
 
     def abstract_table(m: _Mixture) -> np.ndarray:  # z_t(s̄, a) = Σ_{s ∈ φ⁻¹(s̄)} y_t(s, a)
