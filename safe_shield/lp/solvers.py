@@ -299,6 +299,14 @@ def solve_highs(lp: LinearProgram, *,
             h.setOptionValue("presolve", "off")
             h.run()
             status = from_highs(h.getModelStatus())
+            if status is SolverStatus.UNKNOWN:
+                # Without presolve the simplex can stall on such a degenerate program; the
+                # interior point method (with crossover) settles it either way.
+                h.clearSolver()
+                h.setOptionValue("solver", "ipm")
+                h.setOptionValue("run_crossover", "on")
+                h.run()
+                status = from_highs(h.getModelStatus())
     # A signal that arrived has been handled here (KeyboardInterrupt raised, ...).
     require_optimal(status, lp, h.modelStatusToString(h.getModelStatus()), limit)
     solution = np.asarray(h.getSolution().col_value)
