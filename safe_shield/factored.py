@@ -84,8 +84,8 @@ class TransitionFactors:
         """Per factor, the (S, A) key index of every pair and the number of keys."""
         out = []
         for f in range(len(self.domains)):
-            columns = [self.values[:, list(self.parents[f])]]  # (S, |pa|)
-            rows = np.repeat(columns[0][:, None, :], n_actions, axis=1)  # (S, A, |pa|)
+            parent_values = self.values[:, list(self.parents[f])]  # (S, |pa|)
+            rows = np.repeat(parent_values[:, None, :], n_actions, axis=1)  # (S, A, |pa|)
             if self.reads_action[f]:
                 action = np.broadcast_to(np.arange(n_actions)[None, :, None],
                                          (self.n_states, n_actions, 1))
