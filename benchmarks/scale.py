@@ -6,6 +6,11 @@ Each row is an environment at a horizon H; each column one call, run in its own 
 - ``lp1``: :func:`safe_shield.solve` on the true CMDP (LP1 by dynamic programming);
 - ``alwayssafe``: one AlwaysSafe re-plan, :func:`safe_shield.policies.plan` with
   ``tighten=True`` (the tightened LP4 by dynamic programming) from an unknown start;
+- ``alwayssafe-binding``: the same re-plan over Ξ with the true rewards in place of the
+  optimistic ones. With few episodes on a large model the optimistic rewards rate nearly
+  every pair at r_max, every plan earns about the same, and the least-cost plan is optimal at
+  once (the bound is slack, one backward induction); with the true rewards the bound binds
+  and the multiplier search runs (about 20 inductions on the random rows);
 - ``optcmdp``: one OptCMDP re-plan, :func:`safe_shield.dp.solve_lp2_dp`;
 - ``certify``: one certification, :func:`safe_shield.worst_case_cost` with ``tighten=True``
   of a random policy from an unknown start;
@@ -48,7 +53,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-CALLS = ("lp1", "alwayssafe", "optcmdp", "certify", "wrapper", "lp1-highs", "lp4-highs")
+CALLS = ("lp1", "alwayssafe", "alwayssafe-binding", "optcmdp", "certify", "wrapper",
+         "lp1-highs", "lp4-highs")
 #: The DP call each LP call is compared with.
 LP_OF = {"lp1-highs": "lp1", "lp4-highs": "alwayssafe"}
 ROWS = tuple(f"{env}:{h}" for env in ("frozenlake4x4", "frozenlake8x8", "cliff")
@@ -58,7 +64,7 @@ ROWS = tuple(f"{env}:{h}" for env in ("frozenlake4x4", "frozenlake8x8", "cliff")
 TARGETS = {("frozenlake8x8:100", "alwayssafe"): 0.5, ("frozenlake8x8:100", "lp1"): 0.05,
            ("taxi:200", "wrapper"): 1.0, ("taxi:200", "alwayssafe"): 2.0,
            ("taxi:200", "certify"): 0.05, ("random:10000", "certify"): 1.0,
-           ("random:10000", "alwayssafe"): 10.0}
+           ("random:10000", "alwayssafe"): 10.0, ("random:10000", "alwayssafe-binding"): 10.0}
 
 
 @dataclass
@@ -231,6 +237,18 @@ def build_row(name: str, episodes: int, seed: int) -> Row:
 # ----------------------------------------------------------------------------- one call
 
 
+def with_true_rewards(confidence, cmdp):
+    """``confidence`` (a ConfidenceSet) with the true CMDP's rewards as its rewards."""
+    from safe_shield.confidence import ConfidenceSet
+
+    rewards = np.asarray(cmdp.rewards, dtype=np.float64)
+    if confidence.table is not None:
+        return ConfidenceSet.from_table(confidence.table, reward=rewards, cost=confidence.cost,
+                                        terminal=confidence.terminal)
+    return ConfidenceSet(confidence.lower, confidence.upper, estimate=confidence.estimate,
+                         reward=rewards, cost=confidence.cost, terminal=confidence.terminal)
+
+
 def run_call(row: Row, call: str) -> dict:
     """Time one call of ``row``; the answer's headline number comes back too."""
     import safe_shield as ss
@@ -253,6 +271,8 @@ def run_call(row: Row, call: str) -> dict:
         "lp1": lambda: ss.solve(cmdp).value,
         "lp1-highs": lambda: ss.solve(cmdp, solver="highs").value,
         "alwayssafe": lambda: plan(confidence, model, None, tighten=True).objective,
+        "alwayssafe-binding": lambda: plan(with_true_rewards(confidence, cmdp), model, None,
+                                           tighten=True).objective,
         "lp4-highs": lambda: plan(confidence, model, None, solver="highs").objective,
         "optcmdp": lambda: solve_lp2(confidence, cmdp.initial, cmdp.horizon,
                                      cmdp.cost_bound).value,
