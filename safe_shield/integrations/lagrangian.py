@@ -88,8 +88,10 @@ import numpy as np
 
 try:
     from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.buffers import ReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
     from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
@@ -104,15 +106,21 @@ from .sb3 import EpisodePolicyRecorder, ExecutedActionCallback, attach
 
 __all__ = [
     "SIGNALS",
+    "UPDATES",
     "LagrangianCallback",
     "LagrangianCallbacks",
     "LambdaUpdate",
     "attach_lagrangian",
 ]
 
-#: What λ reacts to: ``"auto"`` (the certificate on shielded sub-envs, the realised cost on
-#: the others), ``"certificate"`` (every sub-env must be shielded) or ``"cost"``.
-SIGNALS = ("auto", "certificate", "cost")
+#: What λ reacts to: ``"auto"`` (``"plan"`` on shielded sub-envs, the realised cost on the
+#: others), ``"plan"`` (the worst case of the plan the shield makes for the agent's current
+#: policy: its certificate W, except that a mixed plan counts as on target), ``"certificate"``
+#: (W always; both need every sub-env shielded) or ``"cost"`` (the realised episode cost).
+SIGNALS = ("auto", "plan", "certificate", "cost")
+#: When λ moves: ``"auto"`` (once per rollout for PPO/A2C, once per finished episode for
+#: DQN), ``"rollout"`` or ``"episode"``.
+UPDATES = ("auto", "rollout", "episode")
 
 
 @dataclass(frozen=True)
@@ -147,28 +155,35 @@ class LagrangianCallback(BaseCallback):
     Args:
         cost_bound: ĉ of the episode constraint. None: the shield's ``model.cost_bound`` on
             shielded sub-envs; required for unshielded sub-envs unless ``fixed_lambda`` is set.
-        kp, ki, kd: proportional, integral (per episode) and derivative gains, >= 0.
+        kp, ki, kd: proportional, integral (per update) and derivative gains, >= 0.
         smoothing: α in (0, 1] of the exponential average of the error used by the P and D
-            terms (1: no smoothing). The realised cost of one episode is noisy; the
-            certificate is not, but changes in jumps at every policy update.
+            terms (1: no smoothing); None: 1 per rollout, 0.2 per episode.
         target_factor: aim the signal at target_factor·ĉ, in (0, 1].
-        lam_init: λ (and the integral) before the first episode, in [0, lam_max].
+        lam_init: λ (and the integral) before the first update, in [0, lam_max].
         lam_max: upper clip of λ and of the integral (> 0; ``math.inf`` for none).
         fixed_lambda: a constant λ >= 0; no adaptation.
         signal: one of :data:`SIGNALS`.
+        normalise: divide the error by ĉ (when ĉ > 0), so that the gains do not depend on
+            the scale of the cost.
+        error_clip: clip the (normalised) error to [−error_clip, error_clip] (> 0;
+            ``math.inf`` for none); see the module docstring for why.
+        update: one of :data:`UPDATES`.
+        repenalise: off-policy, rewrite the replay buffer's rewards to r − λ·c with the
+            current λ before every training phase, rather than keep the λ of their step.
 
     Attributes:
         lam: the current multiplier.
-        history: one :class:`LambdaUpdate` per finished episode (all sub-envs, in order).
+        history: one :class:`LambdaUpdate` per update (all sub-envs, in order).
     """
 
     _LOCALS = ("rewards", "infos", "dones")
 
     def __init__(self, cost_bound: float | None = None, *, kp: float = 1.0, ki: float = 0.05,
-                 kd: float = 0.0, smoothing: float = 0.2, target_factor: float = 0.9,
+                 kd: float = 0.0, smoothing: float | None = None, target_factor: float = 0.9,
                  lam_init: float = 0.0, lam_max: float = 100.0,
                  fixed_lambda: float | None = None, signal: str = "auto",
-                 verbose: int = 0) -> None:
+                 normalise: bool = True, error_clip: float = 1.0, update: str = "auto",
+                 repenalise: bool = True, verbose: int = 0) -> None:
         super().__init__(verbose)
         if cost_bound is not None:
             cost_bound = float(cost_bound)
@@ -177,10 +192,11 @@ class LagrangianCallback(BaseCallback):
         self.cost_bound = cost_bound
         self.kp, self.ki, self.kd = _check_gain("kp", kp), _check_gain("ki", ki), \
             _check_gain("kd", kd)
-        smoothing = float(smoothing)
-        if not 0.0 < smoothing <= 1.0:
-            raise ValueError(f"`smoothing` must be in (0, 1], got {smoothing!r}")
-        self.smoothing = smoothing
+        if smoothing is not None:
+            smoothing = float(smoothing)
+            if not 0.0 < smoothing <= 1.0:
+                raise ValueError(f"`smoothing` must be in (0, 1], got {smoothing!r}")
+        self._smoothing = smoothing
         target_factor = float(target_factor)
         if not 0.0 < target_factor <= 1.0:
             raise ValueError(f"`target_factor` must be in (0, 1], got {target_factor!r}")
@@ -201,6 +217,15 @@ class LagrangianCallback(BaseCallback):
         if signal not in SIGNALS:
             raise ValueError(f"unknown signal {signal!r}; choose from {SIGNALS}")
         self.signal = signal
+        self.normalise = bool(normalise)
+        error_clip = float(error_clip)
+        if math.isnan(error_clip) or error_clip <= 0.0:
+            raise ValueError(f"`error_clip` must be > 0 (math.inf for none), got {error_clip!r}")
+        self.error_clip = error_clip
+        if update not in UPDATES:
+            raise ValueError(f"unknown update {update!r}; choose from {UPDATES}")
+        self.update = update
+        self.repenalise = bool(repenalise)
         self.lam = lam_init if fixed_lambda is None else fixed_lambda
         self.history: list[LambdaUpdate] = []
         self._integral = lam_init
@@ -208,8 +233,32 @@ class LagrangianCallback(BaseCallback):
         self._shields: list[SafeWrapper | None] = []
         self._bounds: list[float | None] = []
         self._episode_cost = np.zeros(0)
+        self._episodes = 0
+        # Per rollout: the realised costs of the episodes each sub-env finished since the
+        # last update (the unshielded signal).
+        self._finished: list[list[float]] = []
+        # Off-policy: the unpenalised reward and the cost of every replay-buffer slot.
+        self._raw: np.ndarray | None = None
+        self._slot_costs: np.ndarray | None = None
+        self._buffer_lam = math.nan
 
     # -- set-up ---------------------------------------------------------------------------
+
+    @property
+    def smoothing(self) -> float:
+        """α of the error's average: as given, else 1 (none) per rollout, where the signal is
+        one policy's certificate or a rollout's mean cost, and 0.2 per episode, where it is
+        one noisy episode's."""
+        if self._smoothing is not None:
+            return self._smoothing
+        return 1.0 if self.per_rollout else 0.2
+
+    @property
+    def per_rollout(self) -> bool:
+        """Whether λ moves once per rollout (else once per finished episode)."""
+        if self.update == "auto":
+            return isinstance(self.model, OnPolicyAlgorithm)
+        return self.update == "rollout"
 
     def _on_training_start(self) -> None:
         venv = self.model.get_env()
@@ -221,12 +270,13 @@ class LagrangianCallback(BaseCallback):
         # learn() resets the env when it starts from timestep 0: no episode is in progress.
         if self._episode_cost.shape != (n,) or self.model.num_timesteps == 0:
             self._episode_cost = np.zeros(n)
+            self._finished = [[] for _ in range(n)]
         self._bounds = []
         for i, shield in enumerate(self._shields):
             kind = self._kind(shield)
-            if kind == "certificate" and shield is None:
+            if kind in ("plan", "certificate") and shield is None:
                 raise ValueError(
-                    f"signal='certificate' but sub-env {i} has no SafeWrapper the callback can "
+                    f"signal={kind!r} but sub-env {i} has no SafeWrapper the callback can "
                     "reach (DummyVecEnv only)"
                 )
             bound = self.cost_bound
@@ -243,6 +293,22 @@ class LagrangianCallback(BaseCallback):
                     "cost_bound was given"
                 )
             self._bounds.append(bound)
+        self._set_up_replay()
+
+    def _set_up_replay(self) -> None:
+        """Off-policy with ``repenalise``: the slots' raw rewards and costs, kept beside the
+        replay buffer (slots stored before this callback saw them keep their rewards)."""
+        if not (self.repenalise and isinstance(self.model, OffPolicyAlgorithm)):
+            return
+        buffer = self.model.replay_buffer
+        if type(buffer) is not ReplayBuffer:
+            raise ValueError(
+                f"repenalise=True rewrites a plain ReplayBuffer's rewards; the model has a "
+                f"{type(buffer).__name__} (pass repenalise=False)")
+        if self._raw is None or self._raw.shape != buffer.rewards.shape:
+            self._raw = buffer.rewards.astype(np.float64)
+            self._slot_costs = np.zeros(buffer.rewards.shape)
+            self._buffer_lam = math.nan
 
     def _check_reward_path(self, venv: VecEnv) -> None:
         """Refuse set-ups where the rewritten ``rewards`` would not be what SB3 stores."""
@@ -263,10 +329,14 @@ class LagrangianCallback(BaseCallback):
 
     def _kind(self, shield: SafeWrapper | None) -> str:
         if self.signal == "auto":
-            return "cost" if shield is None else "certificate"
+            return "cost" if shield is None else "plan"
         return self.signal
 
     # -- the step -------------------------------------------------------------------------
+
+    def _on_rollout_start(self) -> None:
+        if self.per_rollout and self.fixed_lambda is None:
+            self._rollout_update()
 
     def _on_step(self) -> bool:
         missing = [name for name in self._LOCALS if name not in self.locals]
@@ -285,6 +355,11 @@ class LagrangianCallback(BaseCallback):
                 f"sub-env {bad} reports no info['cost'] at this step; the Lagrangian needs "
                 "the cost of every step (the SafeWrapper and the AlwaysSafe envs report it)"
             ) from None
+        if self._raw is not None:
+            # _store_transition writes this step into slot `pos` right after on_step.
+            pos = self.model.replay_buffer.pos
+            self._raw[pos] = rewards
+            self._slot_costs[pos] = costs
         # In place: SB3 stores this very array after on_step. The λ of this step is the one
         # in force when it was taken; episodes that end here update λ for the next steps.
         rewards -= (self.lam * costs).astype(rewards.dtype, copy=False)
@@ -293,6 +368,16 @@ class LagrangianCallback(BaseCallback):
             self._end_episode(int(i), infos[int(i)])
         return True
 
+    def _on_rollout_end(self) -> None:
+        # Before the gradient steps: every stored reward with the λ in force now.
+        if self._raw is None or self.lam == self._buffer_lam:
+            return
+        buffer = self.model.replay_buffer
+        n = buffer.buffer_size if buffer.full else buffer.pos
+        buffer.rewards[:n] = (self._raw[:n] - self.lam * self._slot_costs[:n]).astype(
+            buffer.rewards.dtype)
+        self._buffer_lam = self.lam
+
     def _end_episode(self, i: int, info: dict[str, Any]) -> None:
         shield = self._shields[i] if i < len(self._shields) else None
         if shield is None and "shield" in info and self.signal != "cost":
@@ -300,16 +385,72 @@ class LagrangianCallback(BaseCallback):
                 f"sub-env {i} is shielded but its SafeWrapper is out of reach (it must run in "
                 "the learner's process: DummyVecEnv)"
             )
-        kind = self._kind(shield)
-        value = self._certificate(i, shield) if kind == "certificate" \
-            else float(self._episode_cost[i])
-        bound = self._bounds[i] if i < len(self._bounds) else self.cost_bound
+        realised = float(self._episode_cost[i])
         self._episode_cost[i] = 0.0
+        self._episodes += 1
+        if self.per_rollout:
+            if i < len(self._finished):
+                self._finished[i].append(realised)
+            return
+        kind = self._kind(shield)
+        bound = self._bounds[i] if i < len(self._bounds) else self.cost_bound
         target = math.nan if bound is None else self.target_factor * float(bound)
+        value = realised
+        if kind != "cost":
+            value, target = self._judged(i, shield, kind, target)
         if self.fixed_lambda is None:
-            self._update(value - target)
-        self.history.append(LambdaUpdate(len(self.history), i, int(self.num_timesteps), kind,
+            self._update(self._error(value, target, bound))
+        self.history.append(LambdaUpdate(self._episodes - 1, i, int(self.num_timesteps), kind,
                                          value, target, self.lam))
+
+    def _rollout_update(self) -> None:
+        """One update from the certificate of the policy this rollout runs (shielded) or the
+        mean realised cost of the episodes finished since the last update (unshielded)."""
+        signals, targets, errors, kinds = [], [], [], set()
+        for i, shield in enumerate(self._shields):
+            kind = self._kind(shield)
+            bound = self._bounds[i]
+            target = self.target_factor * float(bound)
+            if kind != "cost":
+                value, target = self._judged(i, shield, kind, target)
+            elif self._finished[i]:
+                value = float(np.mean(self._finished[i]))
+            else:
+                continue
+            self._finished[i] = []
+            signals.append(value)
+            targets.append(target)
+            errors.append(self._error(value, target, bound))
+            kinds.add(kind)
+        if not errors:
+            return
+        self._update(float(np.mean(errors)))
+        env = 0 if len(self._shields) == 1 else -1
+        self.history.append(LambdaUpdate(self._episodes, env, int(self.num_timesteps),
+                                         "/".join(sorted(kinds)), float(np.mean(signals)),
+                                         float(np.mean(targets)), self.lam))
+
+    def _error(self, value: float, target: float, bound: float | None) -> float:
+        """signal − target, divided by ĉ when ``normalise`` (and ĉ > 0), clipped."""
+        error = value - target
+        if self.normalise and bound is not None and bound > 0.0:
+            error /= float(bound)
+        return min(max(error, -self.error_clip), self.error_clip)
+
+    def _judged(self, i: int, shield: SafeWrapper, kind: str,
+                target: float) -> tuple[float, float]:
+        """(signal, target) of the shield's verdict on the current policy (kind "plan" or
+        "certificate"): W against ``target``, or for a plan the shield would mix (W > ĉ, a
+        mixing shield whose π_A costs c_A < ĉ) the mixture's planned worst case
+        w·W + (1 − w)·c_A = ĉ against ĉ itself."""
+        worst = self._certificate(i, shield)
+        bound = float(shield.model.cost_bound)
+        if kind == "plan" and shield.mixing and worst > bound + EXACT_SLACK:
+            fallback_cost = float(shield.fallback_cost)
+            if fallback_cost < bound:
+                weight = (bound - fallback_cost) / (worst - fallback_cost)
+                return weight * worst + (1.0 - weight) * fallback_cost, bound
+        return worst, target
 
     @staticmethod
     def _certificate(i: int, shield: SafeWrapper) -> float:
