@@ -82,14 +82,16 @@ def test_fixed_lambda_learns_the_lagrangian_optimal_action(algorithm, kwargs, sh
             q = model.q_net(model.policy.obs_to_tensor(np.array(0))[0]).numpy()[0]
         np.testing.assert_allclose(q, [1.0 - lam, 0.6], atol=0.05)
     history = callbacks.lagrangian.history_arrays()
-    assert len(history["lam"]) >= 1_000 and np.all(history["lam"] == lam)
+    # One record per rollout of PPO (1000 steps of 64), per episode of DQN.
+    assert len(history["lam"]) >= (15 if algorithm is PPO else 1_000)
+    assert np.all(history["lam"] == lam)
 
 
-def _factored_shielded(fallback: str = "optimistic",
+def _factored_shielded(fallback: str = "optimistic", mixing: bool = False,
                        **kwargs: object) -> tuple[gym.Env, SafeWrapper]:
     env = gym.make(FACTORED)
     return env, SafeWrapper(env, AbstractSafetyModel.from_env(env), seed=0, fallback=fallback,
-                            **kwargs)
+                            mixing=mixing, **kwargs)
 
 
 @pytest.mark.parametrize("algorithm", [PPO, DQN])
@@ -119,6 +121,36 @@ def test_the_learner_stores_reward_minus_lambda_cost_of_the_executed_action(algo
     assert callbacks.executed.overrides > 0  # and the actions stored are the executed ones
 
 
+@pytest.mark.parametrize("repenalise", [True, False])
+def test_dqn_replays_every_reward_with_the_current_lambda(repenalise):
+    """λ adapts during the run; with ``repenalise`` (the default) the replay buffer holds
+    R(s, a) − λ·C(s, a) with the *current* λ, and a sampled batch has exactly those rewards;
+    without it, each reward keeps the λ of its step and the buffer disagrees with λ now."""
+    env, wrapper = _factored_shielded(confidence=ConfidenceConfig(reward_range=(0.0, 1.0)))
+    cmdp = env.unwrapped.cmdp
+    model = DQN("MlpPolicy", wrapper, seed=5, **SMALL_DQN)
+    callbacks = attach_lagrangian(model, repenalise=repenalise)
+    model.learn(400, callback=callbacks)
+    lagr = callbacks.lagrangian
+    assert len(set(lagr.history_arrays()["lam"])) > 10  # λ moved
+    buffer = model.replay_buffer
+    n = buffer.pos
+    obs = buffer.observations[:n, 0].reshape(-1).astype(int)
+    actions = buffer.actions[:n, 0].reshape(-1).astype(int)
+    costly = cmdp.costs[obs, actions] > 0
+    assert costly.sum() > 10  # the penalty is exercised
+    now = cmdp.rewards[obs, actions] - lagr.lam * cmdp.costs[obs, actions]
+    if not repenalise:
+        assert np.abs(buffer.rewards[:n, 0] - now)[costly].max() > 0.1
+        return
+    np.testing.assert_allclose(buffer.rewards[:n, 0], now, atol=1e-6)
+    batch = buffer.sample(256)
+    s_ = batch.observations.numpy().reshape(-1).astype(int)
+    a_ = batch.actions.numpy().reshape(-1).astype(int)
+    np.testing.assert_allclose(batch.rewards.numpy().reshape(-1),
+                               cmdp.rewards[s_, a_] - lagr.lam * cmdp.costs[s_, a_], atol=1e-6)
+
+
 def _frozen_ppo(env: gym.Env, logit_a: float) -> PPO:
     """PPO that cannot learn (learning rate 0) with π(a | s) = sigmoid(2·logit_a) everywhere."""
     model = PPO("MlpPolicy", env, seed=2, n_steps=32, batch_size=32, n_epochs=1,
@@ -133,25 +165,52 @@ def _set_logit(model: PPO, logit_a: float) -> None:
         model.policy.action_net.bias.copy_(th.tensor([logit_a, -logit_a]))
 
 
+#: The per-episode update on the raw error, as the callback did before per-rollout updates.
+PER_EPISODE_RAW = {"update": "episode", "normalise": False, "error_clip": math.inf}
+
+
 def test_dual_ascent_rises_while_the_certificate_exceeds_the_target_and_falls_to_zero():
     """Factored (H = 2, cost only for action a at x = 1): a policy playing a w.p. 1/2 in every
     state has worst-case cost exactly 1/2 on any model (x = 1 is reached at t = 1 whatever
     the transitions out of x = 0, and only that step can cost), above ĉ = 0.1; one playing a
-    w.p. ~1e-26 has worst case ~0. Dual ascent (K_p = K_d = 0, K_i = 0.1, target ĉ):
-    λ_k = k·0.1·(1/2 − 0.1) while uncertified, then falls by 0.01 per episode to 0."""
+    w.p. ~1e-26 has worst case ~0. Dual ascent (K_p = K_d = 0, K_i = 0.1, target ĉ), once per
+    rollout on the error (W − ĉ)/ĉ clipped to [−1, 1]: +1 while uncertified, so λ_k = 0.1·k;
+    then −(0.1 − ~0)/0.1 = −1 per rollout, down to 0."""
+    _, wrapper = _factored_shielded(fallback="least-cost")
+    recorder = EpisodePolicyRecorder(wrapper)
+    model = _frozen_ppo(recorder, 0.0)  # n_steps = 32: 16 episodes per rollout
+    callbacks = attach_lagrangian(model, kp=0.0, ki=0.1, target_factor=1.0)
+    model.learn(4 * 32, callback=callbacks)
+    lagr = callbacks.lagrangian
+    h = lagr.history_arrays()
+    assert set(h["kind"]) == {"plan"}
+    np.testing.assert_array_equal(h["episode"], [0, 16, 32, 48])  # one update per rollout
+    np.testing.assert_allclose(h["signal"], 0.5, atol=1e-7)
+    np.testing.assert_allclose(h["target"], 0.1)
+    np.testing.assert_allclose(h["lam"], [0.1, 0.2, 0.3, 0.4], atol=1e-9)
+    assert {r.mode for r in recorder.records} == {"fallback"}
+
+    _set_logit(model, -30.0)
+    model.learn(6 * 32, callback=callbacks, reset_num_timesteps=False)
+    h = lagr.history_arrays()
+    assert np.all(h["signal"][4:] < 1e-20)
+    np.testing.assert_allclose(h["lam"][4:], [0.3, 0.2, 0.1, 0.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_per_episode_dual_ascent_on_the_raw_error():
+    """The same policies with ``update="episode"`` on the raw error W − ĉ: λ_k =
+    k·0.1·(1/2 − 0.1) while uncertified, then falls by 0.01 per episode to 0."""
     _, wrapper = _factored_shielded(fallback="least-cost")
     recorder = EpisodePolicyRecorder(wrapper)
     model = _frozen_ppo(recorder, 0.0)
-    callbacks = attach_lagrangian(model, kp=0.0, ki=0.1, target_factor=1.0)
+    callbacks = attach_lagrangian(model, kp=0.0, ki=0.1, target_factor=1.0, **PER_EPISODE_RAW)
     model.learn(64, callback=callbacks)
     lagr = callbacks.lagrangian
     h = lagr.history_arrays()
     k = np.arange(1, len(h["lam"]) + 1)
-    assert len(k) == 32 and set(h["kind"]) == {"certificate"}
+    assert len(k) == 32 and set(h["kind"]) == {"plan"}
     np.testing.assert_allclose(h["signal"], 0.5, atol=1e-7)
-    np.testing.assert_allclose(h["target"], 0.1)
     np.testing.assert_allclose(h["lam"], 0.04 * k, atol=1e-6)
-    assert {r.mode for r in recorder.records} == {"fallback"}
     peak = lagr.lam
 
     _set_logit(model, -30.0)
@@ -168,27 +227,48 @@ def test_dual_ascent_rises_while_the_certificate_exceeds_the_target_and_falls_to
 
 
 def test_pid_proportional_and_integral_terms_on_the_shield():
-    """K_p = 1, K_i = 0.1, no smoothing: λ_k = e + k·0.1·e with e = 1/2 − 0.9·0.1."""
+    """K_p = 1, K_i = 0.1, no clip: λ_k = e + k·0.1·e with e = (1/2 − 0.9·0.1)/0.1 (the error
+    in units of ĉ), one update per rollout."""
     _, wrapper = _factored_shielded()
     model = _frozen_ppo(wrapper, 0.0)
-    callbacks = attach_lagrangian(model, kp=1.0, ki=0.1, smoothing=1.0)
-    model.learn(32, callback=callbacks)
+    callbacks = attach_lagrangian(model, kp=1.0, ki=0.1, error_clip=math.inf)
+    model.learn(3 * 32, callback=callbacks)
     h = callbacks.lagrangian.history_arrays()
-    e = 0.5 - 0.09
-    k = np.arange(1, 17)
+    e = (0.5 - 0.09) / 0.1
     np.testing.assert_allclose(h["target"], 0.09)
-    np.testing.assert_allclose(h["lam"], e + 0.1 * k * e, atol=1e-6)
+    np.testing.assert_allclose(h["lam"], e + 0.1 * np.arange(1, 4) * e, atol=1e-6)
+
+
+def test_a_mixed_plan_counts_as_on_target():
+    """With mixing and the least-cost π_A (exact cost c_A = 0 on Factored: b at x = 1), the
+    shield runs the policy of worst case W = 1/2 in a share w = ĉ/W = 0.2 of the episodes;
+    the plan's worst case w·W = ĉ is on target, so λ does not move. The raw certificate
+    (``signal="certificate"``) is above the target and λ rises."""
+    lams = {}
+    for signal in ("plan", "certificate"):
+        _, wrapper = _factored_shielded(fallback="least-cost", mixing=True)
+        assert wrapper.fallback_cost == pytest.approx(0.0, abs=1e-12)
+        model = _frozen_ppo(wrapper, 0.0)
+        callbacks = attach_lagrangian(model, kp=0.0, ki=0.1, lam_init=0.5, signal=signal)
+        model.learn(3 * 32, callback=callbacks)
+        h = callbacks.lagrangian.history_arrays()
+        lams[signal] = h["lam"]
+        if signal == "plan":
+            np.testing.assert_allclose(h["signal"], 0.1, atol=1e-9)
+            np.testing.assert_allclose(h["target"], 0.1)
+    np.testing.assert_allclose(lams["plan"], 0.5, atol=1e-9)
+    np.testing.assert_allclose(lams["certificate"], [0.6, 0.7, 0.8], atol=1e-9)
 
 
 @pytest.mark.parametrize("algorithm", [PPO, DQN])
 def test_the_signal_is_the_shields_verdict_on_the_current_policy(algorithm):
-    """While learning, episode k's signal is <= ĉ exactly when the shield certifies the
-    policy of episode k + 1 (same network, same confidence set)."""
+    """While learning with per-episode updates, episode k's signal is <= ĉ exactly when the
+    shield certifies the policy of episode k + 1 (same network, same confidence set)."""
     _, wrapper = _factored_shielded()
     recorder = EpisodePolicyRecorder(wrapper)
     kwargs = {**SMALL_PPO, "learning_rate": 1e-2} if algorithm is PPO else SMALL_DQN
     model = algorithm("MlpPolicy", recorder, seed=3, **kwargs)
-    callbacks = attach_lagrangian(model, ki=0.2)
+    callbacks = attach_lagrangian(model, ki=0.2, update="episode")
     model.learn(1_200, callback=callbacks)
     h = callbacks.lagrangian.history_arrays()
     certified = np.array([r.mode == "certified" for r in recorder.records[1:]])
@@ -214,7 +294,7 @@ def test_without_a_shield_lambda_follows_the_realised_episode_cost():
             return out
 
     model = PPO("MlpPolicy", Costs(env), seed=4, **SMALL_PPO)
-    callbacks = attach_lagrangian(model, cost_bound=0.1, kp=0.0, ki=0.3)
+    callbacks = attach_lagrangian(model, cost_bound=0.1, kp=0.0, ki=0.3, **PER_EPISODE_RAW)
     assert callbacks.executed is None and callbacks.callbacks == [callbacks.lagrangian]
     model.learn(128, callback=callbacks)
     h = callbacks.lagrangian.history_arrays()
@@ -228,17 +308,49 @@ def test_without_a_shield_lambda_follows_the_realised_episode_cost():
     np.testing.assert_allclose(h["lam"], expected, atol=1e-9)
 
 
+def test_without_a_shield_ppo_lambda_follows_the_mean_cost_of_each_rollout():
+    """Per rollout (PPO's default): the signal is the mean realised cost of the episodes
+    finished in the last rollout (none before the first), the error (C̄ − 0.9ĉ)/ĉ clipped."""
+    env = gym.make(FACTORED)
+    costs: list[float] = []
+
+    class Costs(gym.Wrapper):
+        def reset(self, **kwargs):
+            costs.append(0.0)
+            return self.env.reset(**kwargs)
+
+        def step(self, action):
+            out = self.env.step(action)
+            costs[-1] += out[4]["cost"]
+            return out
+
+    model = PPO("MlpPolicy", Costs(env), seed=4, **SMALL_PPO)  # 32 episodes per rollout
+    callbacks = attach_lagrangian(model, cost_bound=0.1, kp=0.0, ki=0.3)
+    model.learn(4 * 64, callback=callbacks)
+    assert callbacks.lagrangian.per_rollout
+    h = callbacks.lagrangian.history_arrays()
+    means = np.array([np.mean(costs[32 * r:32 * (r + 1)]) for r in range(3)])
+    np.testing.assert_allclose(h["signal"], means)
+    np.testing.assert_array_equal(h["episode"], [32, 64, 96])
+    lam, expected = 0.0, []
+    for c in means:
+        lam = max(0.0, lam + 0.3 * min(max((c - 0.09) / 0.1, -1.0), 1.0))
+        expected.append(lam)
+    np.testing.assert_allclose(h["lam"], expected, atol=1e-9)
+
+
 def test_lam_max_caps_lambda_and_the_integral():
     _, wrapper = _factored_shielded()
     model = _frozen_ppo(wrapper, 0.0)
-    callbacks = attach_lagrangian(model, kp=1.0, ki=1.0, smoothing=1.0, lam_max=2.0)
+    callbacks = attach_lagrangian(model, kp=1.0, ki=1.0, error_clip=math.inf, lam_max=2.0)
     model.learn(32, callback=callbacks)
     lagr = callbacks.lagrangian
     assert lagr.lam == 2.0 and lagr.state_dict()["integral"] == 2.0
-    # Anti-windup: one certified episode brings λ below the cap at once.
+    # Anti-windup: one certified rollout brings λ below the cap at once: the error is
+    # (0 − 0.09)/0.1, the integral 2 − 0.9, λ = −0.9 + 1.1.
     _set_logit(model, -30.0)
     model.learn(32, callback=callbacks, reset_num_timesteps=False)
-    assert lagr.history[16].lam == pytest.approx(2.0 - 0.09 - 0.09, abs=1e-6)
+    assert lagr.history[1].lam == pytest.approx(0.2, abs=1e-6)
 
 
 def test_state_dict_round_trip_and_csv(tmp_path):
@@ -255,7 +367,7 @@ def test_state_dict_round_trip_and_csv(tmp_path):
     path = tmp_path / "lambda.csv"
     lagr.write_csv(path)
     lines = path.read_text().splitlines()
-    assert lines[0] == "episode,env,timestep,kind,signal,target,lam" and len(lines) == 17
+    assert lines[0] == "episode,env,timestep,kind,signal,target,lam" and len(lines) == 2
     with pytest.raises(ValueError, match="keys"):
         copy.load_state_dict({"lam": 1.0})
     with pytest.raises(ValueError, match="outside"):
@@ -273,6 +385,8 @@ def test_state_dict_round_trip_and_csv(tmp_path):
     ({"fixed_lambda": -0.5}, r"`fixed_lambda` must be .* got -0.5"),
     ({"cost_bound": -1.0}, r"`cost_bound` must be .* got -1.0"),
     ({"signal": "reward"}, r"unknown signal 'reward'"),
+    ({"error_clip": 0.0}, r"`error_clip` must be > 0 .* got 0.0"),
+    ({"update": "step"}, r"unknown update 'step'"),
 ])
 def test_bad_arguments_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -255,9 +255,10 @@ class LagrangianCallback(BaseCallback):
 
     @property
     def per_rollout(self) -> bool:
-        """Whether λ moves once per rollout (else once per finished episode)."""
+        """Whether λ moves once per rollout (else once per finished episode); ``"auto"``
+        is per rollout once the callback knows an on-policy model."""
         if self.update == "auto":
-            return isinstance(self.model, OnPolicyAlgorithm)
+            return isinstance(getattr(self, "model", None), OnPolicyAlgorithm)
         return self.update == "rollout"
 
     def _on_training_start(self) -> None:
@@ -335,7 +336,7 @@ class LagrangianCallback(BaseCallback):
     # -- the step -------------------------------------------------------------------------
 
     def _on_rollout_start(self) -> None:
-        if self.per_rollout and self.fixed_lambda is None:
+        if self.per_rollout:
             self._rollout_update()
 
     def _on_step(self) -> bool:
@@ -410,7 +411,7 @@ class LagrangianCallback(BaseCallback):
         for i, shield in enumerate(self._shields):
             kind = self._kind(shield)
             bound = self._bounds[i]
-            target = self.target_factor * float(bound)
+            target = math.nan if bound is None else self.target_factor * float(bound)
             if kind != "cost":
                 value, target = self._judged(i, shield, kind, target)
             elif self._finished[i]:
@@ -424,7 +425,8 @@ class LagrangianCallback(BaseCallback):
             kinds.add(kind)
         if not errors:
             return
-        self._update(float(np.mean(errors)))
+        if self.fixed_lambda is None:
+            self._update(float(np.mean(errors)))
         env = 0 if len(self._shields) == 1 else -1
         self.history.append(LambdaUpdate(self._episodes, env, int(self.num_timesteps),
                                          "/".join(sorted(kinds)), float(np.mean(signals)),
