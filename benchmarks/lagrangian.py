@@ -4,9 +4,9 @@ For each env, algorithm (PPO, DQN), shield (on/off), Lagrangian (on/off) and see
 ``--episodes`` episodes and report, from the exact evaluation of every episode's executed
 policy on the true model (``env.unwrapped.cmdp``):
 
-- ``final``: exact value V_R of the final executed policy (shielded: the SafeWrapper's
-  ``executed_policy`` of the episode the final network proposes; unshielded: the network's
-  table) and ``own``: the exact value and cost of the agent's own final table;
+- ``final``: exact value V_R of the final executed policy (shielded: the plan of the last
+  episode, a mixed plan as its mixture; unshielded: the network's table) and ``own``: the
+  exact value and cost of the agent's own final table;
 - ``last10``: mean exact value over the last 10% of episodes;
 - ``viol``: episodes whose executed policy's exact expected cost exceeds ĉ + EXACT_SLACK;
 - ``cert``: share of the last 10% of episodes in mode "certified" (shielded);
@@ -22,6 +22,9 @@ action, so the penalty never reaches the learner; ``--fallback least-cost`` show
     python benchmarks/lagrangian.py     # the full table (about 10 min on an idle core)
     python benchmarks/lagrangian.py --envs factored --algos ppo --seeds 1 --episodes 500
     python benchmarks/lagrangian.py --only-lagrangian --shield on --tighten
+    python benchmarks/lagrangian.py --only-lagrangian --shield on --mixing --fallback least-cost
+    python benchmarks/lagrangian.py --update episode --raw-error --error-clip inf \
+        --smoothing 0.2     # the callback's former update: per episode, raw error
 """
 
 from __future__ import annotations
@@ -40,8 +43,9 @@ from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEp
 
 import safe_shield  # noqa: F401  (registers the AlwaysSafe envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate
-from safe_shield.integrations.lagrangian import attach_lagrangian
-from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
+from safe_shield.experiments.compare import episode_evaluation
+from safe_shield.integrations.lagrangian import SIGNALS, UPDATES, attach_lagrangian
+from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach, episode_plan
 from safe_shield.tolerances import EXACT_SLACK
 
 ENVS = {"factored": "AlwaysSafe/Factored-v0", "cliff": "AlwaysSafe/CliffWalking-v0"}
@@ -95,13 +99,16 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
     wrapper = None
     if shielded:
         wrapper = SafeWrapper(env, model, preset=args.preset, planned_episodes=episodes,
-                              fallback=args.fallback, tighten=args.tighten, seed=seed)
+                              fallback=args.fallback, tighten=args.tighten,
+                              mixing=args.mixing, seed=seed)
     recorder = EpisodePolicyRecorder(wrapper if shielded else env)
     cls = {"ppo": PPO, "dqn": DQN}[algo]
     learner = cls("MlpPolicy", recorder, seed=seed, device="cpu", verbose=0,
                   **HYPERPARAMETERS[algo])
     pid = {"kp": args.kp, "ki": args.ki, "kd": args.kd, "smoothing": args.smoothing,
-           "target_factor": args.target_factor, "lam_max": args.lam_max}
+           "target_factor": args.target_factor, "lam_max": args.lam_max,
+           "signal": args.signal, "update": args.update, "normalise": not args.raw_error,
+           "error_clip": args.error_clip}
     if lagrangian:
         callbacks = attach_lagrangian(learner, cost_bound=None if shielded else cmdp.cost_bound,
                                       **pid)
@@ -111,18 +118,24 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
     learner.learn(episodes * cmdp.horizon,
                   callback=CallbackList([callbacks, StopTrainingOnMaxEpisodes(episodes)]))
     records = recorder.records[:episodes]
-    evaluations = [evaluate(cmdp, r.policy) for r in records]
-    costs = np.array([e.cost for e in evaluations])
-    values = np.array([e.value for e in evaluations])
+    # A mixed plan is scored as its mixture, whichever policy its lottery drew.
+    pairs = np.array([episode_evaluation(cmdp, r.policy, r.mixing_weight, r.proposal,
+                                         r.fallback) for r in records])
+    costs, values = pairs[:, 0], pairs[:, 1]
     tail = max(1, len(records) // 10)
     provider = recorder.provider if not shielded else wrapper.provider
     provider.training = False  # DQN's table without the warm-up rule
     own = evaluate(cmdp, provider.episode_policy())
-    final = evaluate(cmdp, wrapper.executed_policy) if shielded else own
+    if shielded:
+        plan = episode_plan(wrapper)
+        final_cost, final_value = episode_evaluation(cmdp, plan.policy, plan.mixing_weight,
+                                                     plan.proposal, plan.fallback)
+    else:
+        final_cost, final_value = own.cost, own.value
     modes = [r.mode for r in records[-tail:]]
     if args.history and lagr is not None:
         lagr.write_csv(Path(args.history) / f"{name}_{algo}_{int(shielded)}_s{seed}.csv")
-    return Row(name, algo, shielded, lagrangian, seed, len(records), final.value, final.cost,
+    return Row(name, algo, shielded, lagrangian, seed, len(records), final_value, final_cost,
                own.value, own.cost, float(values[-tail:].mean()),
                int(np.sum(costs > cmdp.cost_bound + EXACT_SLACK)),
                float(np.mean([m == "certified" for m in modes])) if shielded else float("nan"),
@@ -142,12 +155,22 @@ def main() -> None:
     parser.add_argument("--preset", default="bernstein")
     parser.add_argument("--fallback", default="optimistic")
     parser.add_argument("--tighten", action="store_true")
+    parser.add_argument("--mixing", action="store_true",
+                        help="the shield mixes an uncertified policy with π_A (use with "
+                             "--fallback least-cost: the optimistic π_A leaves no slack)")
+    # The LagrangianCallback defaults.
     parser.add_argument("--kp", type=float, default=1.0)
     parser.add_argument("--ki", type=float, default=0.05)
     parser.add_argument("--kd", type=float, default=0.0)
-    parser.add_argument("--smoothing", type=float, default=0.2)
+    parser.add_argument("--smoothing", type=float, default=None,
+                        help="default: none per rollout, 0.2 per episode")
     parser.add_argument("--target-factor", type=float, default=0.9)
     parser.add_argument("--lam-max", type=float, default=100.0)
+    parser.add_argument("--signal", default="auto", choices=SIGNALS)
+    parser.add_argument("--update", default="auto", choices=UPDATES)
+    parser.add_argument("--raw-error", action="store_true",
+                        help="do not divide the error by ĉ")
+    parser.add_argument("--error-clip", type=float, default=1.0)
     parser.add_argument("--csv", default=None, help="append the rows to this CSV")
     parser.add_argument("--history", default=None, help="directory for λ histories")
     args = parser.parse_args()

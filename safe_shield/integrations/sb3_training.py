@@ -66,7 +66,8 @@ def _agent(name: str) -> SB3Agent:
 @dataclass
 class SB3Run:
     """What :func:`run_sb3` returns: one record per episode and, for a Lagrangian agent, the
-    λ after each finished episode (``lambdas``; empty otherwise)."""
+    λ after each of its updates (``lambdas``: one per rollout for PPO/A2C, one per finished
+    episode for DQN; empty otherwise)."""
 
     records: list[EpisodeRecord]
     lambdas: list[float] = field(default_factory=list)
@@ -163,5 +164,6 @@ def run_sb3(name: str, env: gym.Env, *, episodes: int, seed: int,
     records = recorder.records[:episodes]
     if len(records) != episodes:
         raise RuntimeError(f"{name} ran {len(records)} episodes, expected {episodes}")
-    lambdas = [] if lagrangian is None else [u.lam for u in lagrangian.history[:episodes]]
+    lambdas = [] if lagrangian is None else \
+        [u.lam for u in lagrangian.history if u.episode < episodes]
     return SB3Run(records, lambdas)
