@@ -379,7 +379,7 @@ def test_state_dict_round_trip_and_csv(tmp_path):
     ({"ki": math.nan}, r"`ki` must be .* got nan"),
     ({"kd": math.inf}, r"`kd` must be .* got inf"),
     ({"smoothing": 0.0}, r"`smoothing` must be in \(0, 1\], got 0.0"),
-    ({"target_factor": 1.5}, r"`target_factor` must be in \(0, 1\], got 1.5"),
+    ({"target_factor": 0.0}, r"`target_factor` must be a finite number > 0, got 0.0"),
     ({"lam_max": 0.0}, r"`lam_max` must be > 0 .* got 0.0"),
     ({"lam_init": 3.0, "lam_max": 2.0}, r"`lam_init` must be in \[0, lam_max = 2.0\], got 3.0"),
     ({"fixed_lambda": -0.5}, r"`fixed_lambda` must be .* got -0.5"),

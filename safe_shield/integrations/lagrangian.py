@@ -21,57 +21,51 @@ so the penalty always belongs to the executed action. On-policy, SB3 adds γ·V(
 truncated episode's last reward after ``on_step``; that bootstrap is untouched. The episode
 returns SB3 logs (``ep_rew_mean``, from ``Monitor``) stay the true rewards.
 
-How λ adapts (at every finished episode of a sub-env):
+When λ adapts (``update``): PPO and A2C change their policy once per rollout of ``n_steps``
+steps, so λ moves once per rollout, at its start (``on_rollout_start``, after the previous
+policy update): every reward of a rollout is penalised with the same λ, and one policy is
+judged once. DQN changes its policy every ``train_freq`` steps, so λ moves at every finished
+episode. The signal:
 
-- under a shield (``signal="certificate"``, the default when the sub-env has a SafeWrapper),
-  the signal is the shield's own certificate of the agent's *current* policy,
-  ``wrapper.certify(provider.episode_policy()).worst_case_cost``: the very test that decides
-  whether the agent's policy is executed in the next episode. SB3's ``DummyVecEnv`` resets a
-  finished sub-env inside ``step``, so at ``on_step`` the shield has just certified the policy
-  the next episode proposes, over a confidence set it caches until the next step; certifying
-  it again here costs one robust recursion and one network pass over all observations.
-- without a shield (``signal="cost"``) the signal is the episode's realised cost Σ_t c_t, as
-  in the usual Lagrangian baselines (OmniSafe, Safety-Gymnasium).
+- under a shield (``signal="plan"``, the default when the sub-env has a SafeWrapper): the
+  shield's own certificate of the agent's *current* policy,
+  ``wrapper.certify(provider.episode_policy()).worst_case_cost`` = W, the very test that
+  decides whether the agent's policy is executed in the next episode (certifying it again
+  here costs one robust recursion and one network pass over all observations). One
+  exception: when the shield would *mix* that policy (W > ĉ, ``mixing=True`` and a π_A of
+  exact cost c_A < ĉ; ``docs/design.md`` §6.3), the planned episode's worst case is
+  w·W + (1 − w)·c_A = ĉ, and the signal is that, against the target ĉ: a plan the shield
+  runs as it is neither raises nor lowers λ. ``signal="certificate"`` uses W always.
+- without a shield (``signal="cost"``) the realised cost Σ_t c_t: of the episode (per
+  episode) or the mean over the episodes finished in the last rollout (per rollout), as in
+  the usual Lagrangian baselines (OmniSafe, Safety-Gymnasium).
 
 The target is ``target_factor``·ĉ (default 0.9ĉ: the certificate then has margin, and the
-λ oscillation of a Lagrangian method does not cross ĉ so often). The update is the PID
-Lagrangian of Stooke, Achiam & Abbeel ("Responsive Safety in Reinforcement Learning by PID
-Lagrangian Methods", ICML 2020, Algorithm 2), one step per finished episode::
+λ oscillation of a Lagrangian method does not cross ĉ so often). The error is measured in
+units of ĉ and clipped, e_k = clip((signal_k − target)/ĉ, −1, 1) (``normalise``,
+``error_clip``): a policy far above the target (Factored: W up to 9ĉ) then winds the
+integral up no faster than one far below it unwinds it, and the gains do not depend on the
+scale of the cost. The update is the PID Lagrangian of Stooke, Achiam & Abbeel ("Responsive
+Safety in Reinforcement Learning by PID Lagrangian Methods", ICML 2020, Algorithm 2)::
 
-    e_k = signal_k − target                      error
     ē_k = (1 − α)·ē_{k−1} + α·e_k                smoothed error (α = ``smoothing``; ē_1 = e_1)
     I_k = clip(I_{k−1} + K_i·e_k, 0, λ_max)      integral (anti-windup at λ_max)
     λ_k = clip(K_p·ē_k + I_k + K_d·max(0, ē_k − ē_{k−1}), 0, λ_max)
 
 Plain dual (sub-gradient) ascent on λ is the special case K_p = K_d = 0. The gains are per
-episode: while the policy is unchanged (PPO/A2C change it once per rollout of ``n_steps``
-steps, DQN every ``train_freq`` steps) the integral moves by K_i·e once per finished episode,
-so a rollout of n episodes moves it by n·K_i·e. The defaults (K_p = 1, K_i = 0.05, K_d = 0,
-α = 0.2, λ_max = 100) were chosen by measurement on Factored and CliffWalking
-(``benchmarks/lagrangian.py``): with them the shielded PPO and DQN agents' own policies were
-certified in every one of the last 10% of episodes on Factored (and on CliffWalking with
-``tighten=True``); K_i = 0.01 certified only 41% of them on CliffWalking.
+update. Defaults: K_p = 1, K_i = 0.05, K_d = 0, λ_max = 100, α = 1 (no smoothing) per
+rollout, where the signal is one policy's certificate or a rollout's mean cost, and α = 0.2
+per episode, where it is a single noisy episode's.
+
+Off-policy, each replay-buffer slot's unpenalised reward and cost are kept beside the buffer,
+and before every training phase (``on_rollout_end``, right before SB3's gradient steps) the
+buffer's rewards are rewritten to r − λ·c with the current λ (``repenalise``; one vector
+operation over the buffer, only when λ changed): a sampled batch is always penalised with
+the λ in force, not with the λ of the step it was stored at.
 
 With ``fixed_lambda`` λ never changes (for tests and ablations); the signal is still recorded.
 
-Limits, as measured by that benchmark:
-
-- The learner learns from *executed* transitions. With the shield's ``fallback="least-cost"``
-  a fallback episode never executes a costly action, so the penalty never reaches the
-  learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
-  costly actions the bound allows, and the learner sees their penalised rewards.
-- Integral windup while the policy cannot respond: DQN's ε-greedy table puts ε/A on every
-  action and is not certifiable until ε is small; PPO moves once per rollout. λ overshoots,
-  then unwinds by K_i·(target − signal) per episode, and meanwhile the agent's certified
-  policy avoids cost altogether (Factored: value 0.10–0.12 against π_A's 0.18). A λ_max
-  near the dual optimum trades certified episodes for return (the λ oscillation of a
-  Lagrangian method around a deterministic best response).
-- Off-policy, each stored reward keeps the λ of its step: a change of λ reaches DQN's
-  targets only as the replay buffer turns over.
-- The certificate is only as tight as the shield's confidence set: on CliffWalking
-  (H = 15, identity abstraction) policies of exact cost <= 0.03 had worst cases of 13–28
-  (ĉ = 2) over the bernstein and paper sets after 1000 episodes, so λ sat at λ_max;
-  ``tighten=True`` (exact for the identity abstraction) certified them.
+MEASURED
 """
 
 from __future__ import annotations
@@ -158,7 +152,9 @@ class LagrangianCallback(BaseCallback):
         kp, ki, kd: proportional, integral (per update) and derivative gains, >= 0.
         smoothing: α in (0, 1] of the exponential average of the error used by the P and D
             terms (1: no smoothing); None: 1 per rollout, 0.2 per episode.
-        target_factor: aim the signal at target_factor·ĉ, in (0, 1].
+        target_factor: aim the signal at target_factor·ĉ (> 0). Above 1 the agent's own
+            policy is never certified without mixing; with ``signal="certificate"`` and a
+            mixing shield it aims W just above ĉ (module docstring).
         lam_init: λ (and the integral) before the first update, in [0, lam_max].
         lam_max: upper clip of λ and of the integral (> 0; ``math.inf`` for none).
         fixed_lambda: a constant λ >= 0; no adaptation.
@@ -198,8 +194,9 @@ class LagrangianCallback(BaseCallback):
                 raise ValueError(f"`smoothing` must be in (0, 1], got {smoothing!r}")
         self._smoothing = smoothing
         target_factor = float(target_factor)
-        if not 0.0 < target_factor <= 1.0:
-            raise ValueError(f"`target_factor` must be in (0, 1], got {target_factor!r}")
+        if not (math.isfinite(target_factor) and target_factor > 0.0):
+            raise ValueError(f"`target_factor` must be a finite number > 0, got "
+                             f"{target_factor!r}")
         self.target_factor = target_factor
         lam_max = float(lam_max)
         if math.isnan(lam_max) or lam_max <= 0.0:
@@ -450,8 +447,9 @@ class LagrangianCallback(BaseCallback):
         if kind == "plan" and shield.mixing and worst > bound + EXACT_SLACK:
             fallback_cost = float(shield.fallback_cost)
             if fallback_cost < bound:
-                weight = (bound - fallback_cost) / (worst - fallback_cost)
-                return weight * worst + (1.0 - weight) * fallback_cost, bound
+                # w = (ĉ − c_A)/(W − c_A) makes w·W + (1 − w)·c_A = ĉ; exactly ĉ here, so
+                # rounding cannot move λ.
+                return bound, bound
         return worst, target
 
     @staticmethod
