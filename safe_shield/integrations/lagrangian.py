@@ -65,7 +65,37 @@ the λ in force, not with the λ of the step it was stored at.
 
 With ``fixed_lambda`` λ never changes (for tests and ablations); the signal is still recorded.
 
-MEASURED
+Measured (``safe-shield compare``, Factored, K = 2000, 5 seeds, the KL preset with
+tightening; the README has the table; ``benchmarks/lagrangian.py`` and the commands there
+reproduce the single runs):
+
+- The former update (once per finished episode, raw error, α = 0.2) let λ overshoot to ≈ 5.9:
+  PPO runs 64 Factored episodes per rollout, so the integral took 64 steps per policy, and the
+  errors were lopsided (+0.41 for the initial policy, at most −0.09 below the target). PPO's
+  policy collapsed to b at (1, 1) (own cost 0.001) and did not recover: with the target ĉ, λ
+  was back at 0 by episode 1520 and the own cost was still 0.001 at episode 2000. Shielded
+  PPO and DQN ended at 0.100 and 0.120 (3 seeds). Once per rollout on the clipped error in
+  units of ĉ, λ stays within 0–2.1 around the dual optimum λ* = 1 (the Lagrangian reward of a
+  at (1, 1) is 1 − λ) and the shielded agents end at 0.176 (PPO, 0.167–0.182, 34% of the last
+  episodes certified) and 0.144 (DQN, 61%), without mixing and with the optimistic π_A.
+- The certificate is tight there: W of PPO's policies was 1.02–1.06 times their exact cost
+  after the first hundred episodes. What limits a certified policy is its own precision: it
+  beats π_A's 0.18 only with exact cost in [0.08, 0.094] (its value is 0.1 + its cost, and
+  W <= ĉ), and PPO's cost moves by 0.05–0.1 per update (the logit of a at (1, 1) by ~0.7), so
+  λ oscillates and the last episodes alternate between certified 0.15–0.19 and π_A's 0.18.
+  DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
+  policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
+- With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
+  0.1 + ĉ·(its cost)/W, within 6% of the optimum 0.2 for a tight W, so pushing the agent under
+  ĉ only loses value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
+  plain ones with mixing: 0.191 and 0.192, the agent's own share 0.10 of the last episodes.
+  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.189 and
+  0.190 (2 seeds) with the agent's share 0.79–0.80; DQN, bimodal, loses value that way.
+- The learner learns from *executed* transitions. With ``fallback="least-cost"`` and no
+  mixing a fallback episode never executes a costly action, so the penalty never reaches the
+  learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
+  costly actions the bound allows, and the learner sees their penalised rewards.
+CLIFF
 """
 
 from __future__ import annotations
@@ -119,12 +149,14 @@ UPDATES = ("auto", "rollout", "episode")
 
 @dataclass(frozen=True)
 class LambdaUpdate:
-    """One finished episode as seen by :class:`LagrangianCallback`.
+    """One update of λ by :class:`LagrangianCallback` (or, with ``fixed_lambda``, one
+    reading of the signal).
 
-    ``signal`` is the certificate's worst case or the realised episode cost (``kind`` says
-    which), ``target`` = target_factor·ĉ (NaN when no ĉ is known and λ is fixed), ``lam`` the
-    multiplier after the update, ``timestep`` the model's ``num_timesteps`` at the episode's
-    last step, ``env`` the sub-env index.
+    ``episode`` is the number of episodes finished before it (per episode: the index of the
+    episode that just ended), ``env`` the sub-env (−1: the mean over several sub-envs, per
+    rollout), ``timestep`` the model's ``num_timesteps``, ``kind`` the signal (``"plan"``,
+    ``"certificate"`` or ``"cost"``), ``signal`` its value, ``target`` what it was compared
+    with (NaN when no ĉ is known and λ is fixed), ``lam`` the multiplier after the update.
     """
 
     episode: int
@@ -266,7 +298,8 @@ class LagrangianCallback(BaseCallback):
         self._shields = _shields_of(venv)
         n = venv.num_envs
         # learn() resets the env when it starts from timestep 0: no episode is in progress.
-        if self._episode_cost.shape != (n,) or self.model.num_timesteps == 0:
+        if self._episode_cost.shape != (n,) or len(self._finished) != n \
+                or self.model.num_timesteps == 0:
             self._episode_cost = np.zeros(n)
             self._finished = [[] for _ in range(n)]
         self._bounds = []
@@ -494,12 +527,14 @@ class LagrangianCallback(BaseCallback):
     def state_dict(self) -> dict[str, Any]:
         """λ, the PID's memory and the history (the gains are constructor arguments)."""
         return {"lam": self.lam, "integral": self._integral, "smoothed": self._smoothed,
-                "episode_cost": self._episode_cost.copy(),
+                "episode_cost": self._episode_cost.copy(), "episodes": self._episodes,
+                "finished": [list(costs) for costs in self._finished],
                 "history": [astuple(u) for u in self.history]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved."""
-        expected = {"lam", "integral", "smoothed", "episode_cost", "history"}
+        expected = {"lam", "integral", "smoothed", "episode_cost", "episodes", "finished",
+                    "history"}
         if set(state) != expected:
             raise ValueError(f"a LagrangianCallback state has keys {sorted(expected)}, got "
                              f"{sorted(state)}")
@@ -510,6 +545,8 @@ class LagrangianCallback(BaseCallback):
         self._integral = float(state["integral"])
         self._smoothed = None if state["smoothed"] is None else float(state["smoothed"])
         self._episode_cost = np.array(state["episode_cost"], dtype=np.float64)
+        self._episodes = int(state["episodes"])
+        self._finished = [[float(c) for c in costs] for costs in state["finished"]]
         self.history = [LambdaUpdate(*row) for row in state["history"]]
 
 
