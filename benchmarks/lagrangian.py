@@ -9,7 +9,8 @@ policy on the true model (``env.unwrapped.cmdp``):
   exact value and cost of the agent's own final table;
 - ``last10``: mean exact value over the last 10% of episodes;
 - ``viol``: episodes whose executed policy's exact expected cost exceeds ĉ + EXACT_SLACK;
-- ``cert``: share of the last 10% of episodes in mode "certified" (shielded);
+- ``cert``: the agent's own share of the last 10% of episodes (shielded; the mean of the
+  plans' mixing weights: 1 certified, w mixed, 0 fallback, as in ``compare``);
 - ``lam``: final λ (Lagrangian runs).
 
 Envs: ``factored`` (``AlwaysSafe/Factored-v0``, the abstraction that keeps x; ĉ = 0.1, the
@@ -21,7 +22,7 @@ action, so the penalty never reaches the learner; ``--fallback least-cost`` show
 
     python benchmarks/lagrangian.py     # the full table (about 10 min on an idle core)
     python benchmarks/lagrangian.py --envs factored --algos ppo --seeds 1 --episodes 500
-    python benchmarks/lagrangian.py --only-lagrangian --shield on --tighten
+    python benchmarks/lagrangian.py --only-lagrangian --shield on --no-tighten
     python benchmarks/lagrangian.py --only-lagrangian --shield on --mixing --fallback least-cost
     python benchmarks/lagrangian.py --update episode --raw-error --error-clip inf \
         --smoothing 0.2     # the callback's former update: per episode, raw error
@@ -43,6 +44,7 @@ from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEp
 
 import safe_shield  # noqa: F401  (registers the AlwaysSafe envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate
+from safe_shield.config import ConfidenceConfig
 from safe_shield.experiments.compare import episode_evaluation
 from safe_shield.integrations.lagrangian import SIGNALS, UPDATES, attach_lagrangian
 from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach, episode_plan
@@ -98,9 +100,9 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
     model = abstract_model(name, env)
     wrapper = None
     if shielded:
-        wrapper = SafeWrapper(env, model, preset=args.preset, planned_episodes=episodes,
-                              fallback=args.fallback, tighten=args.tighten,
-                              mixing=args.mixing, seed=seed)
+        confidence = ConfidenceConfig(preset=args.preset, planned_episodes=episodes)
+        wrapper = SafeWrapper(env, model, confidence=confidence, fallback=args.fallback,
+                              tighten=not args.no_tighten, mixing=args.mixing, seed=seed)
     recorder = EpisodePolicyRecorder(wrapper if shielded else env)
     cls = {"ppo": PPO, "dqn": DQN}[algo]
     learner = cls("MlpPolicy", recorder, seed=seed, device="cpu", verbose=0,
@@ -132,13 +134,14 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
                                                      plan.proposal, plan.fallback)
     else:
         final_cost, final_value = own.cost, own.value
-    modes = [r.mode for r in records[-tail:]]
+    # The agent's own share: 1 certified, the weight of a mixed plan, 0 a fallback.
+    shares = [r.mixing_weight for r in records[-tail:]]
     if args.history and lagr is not None:
         lagr.write_csv(Path(args.history) / f"{name}_{algo}_{int(shielded)}_s{seed}.csv")
     return Row(name, algo, shielded, lagrangian, seed, len(records), final_value, final_cost,
                own.value, own.cost, float(values[-tail:].mean()),
                int(np.sum(costs > cmdp.cost_bound + EXACT_SLACK)),
-               float(np.mean([m == "certified" for m in modes])) if shielded else float("nan"),
+               float(np.mean(shares)) if shielded else float("nan"),
                lagr.lam if lagr is not None else float("nan"), time.perf_counter() - start)
 
 
@@ -152,9 +155,9 @@ def main() -> None:
                         help="one number, or env=number pairs")
     parser.add_argument("--shield", default="on,off")
     parser.add_argument("--only-lagrangian", action="store_true")
-    parser.add_argument("--preset", default="bernstein")
+    parser.add_argument("--preset", default="kl")
     parser.add_argument("--fallback", default="optimistic")
-    parser.add_argument("--tighten", action="store_true")
+    parser.add_argument("--no-tighten", action="store_true")
     parser.add_argument("--mixing", action="store_true",
                         help="the shield mixes an uncertified policy with π_A (use with "
                              "--fallback least-cost: the optimistic π_A leaves no slack)")
