@@ -86,11 +86,13 @@ reproduce the single runs):
   DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
   policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
 - With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
-  0.1 + ĉ·(its cost)/W, within 6% of the optimum 0.2 for a tight W, so pushing the agent under
-  ĉ only loses value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
+  0.1 + ĉ·(its cost)/W: the optimum 0.2 for a tight W, 0.19 at the W ≈ 1.1·(cost) measured
+  for the plain agents' rarely executed policies, so pushing the agent under ĉ only loses
+  value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
   plain ones with mixing: 0.191 and 0.192, the agent's own share 0.10 of the last episodes.
-  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.189 and
-  0.190 (2 seeds) with the agent's share 0.79–0.80; DQN, bimodal, loses value that way.
+  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.188
+  (0.183–0.194, 5 seeds, ``benchmarks/lagrangian.py``) with the agent's own share 0.76 of
+  the last episodes; DQN, whose table is near 0 or near 1 at (1, 1), cannot aim that way.
 - The learner learns from *executed* transitions. With ``fallback="least-cost"`` and no
   mixing a fallback episode never executes a costly action, so the penalty never reaches the
   learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
