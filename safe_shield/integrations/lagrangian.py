@@ -81,8 +81,9 @@ reproduce the single runs):
 - The certificate is tight there: W of PPO's policies was 1.02–1.06 times their exact cost
   after the first hundred episodes. What limits a certified policy is its own precision: it
   beats π_A's 0.18 only with exact cost in [0.08, 0.094] (its value is 0.1 + its cost, and
-  W <= ĉ), and PPO's cost moves by 0.05–0.1 per update (the logit of a at (1, 1) by ~0.7), so
-  λ oscillates and the last episodes alternate between certified 0.15–0.19 and π_A's 0.18.
+  W <= ĉ), and PPO's cost moves by 0.03–0.12 between successive updates (a traced run near
+  the target), so λ oscillates and the last episodes alternate between certified 0.15–0.19
+  and π_A's 0.18.
   DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
   policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
 - With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
@@ -97,7 +98,22 @@ reproduce the single runs):
   mixing a fallback episode never executes a costly action, so the penalty never reaches the
   learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
   costly actions the bound allows, and the learner sees their penalised rewards.
-CLIFF
+- CliffWalking (4×6, H = 15, ĉ = 2, constrained optimum −10; K = 1000, 5 seeds, optimistic
+  π_A, no mixing): the shielded Lagrangian PPO has 0 violations, its own policy in 52% of the
+  last 10% of episodes, and ends at −14.8 (−24.7 to −10.9), not within 10% of −10. What
+  limits it is PPO's own learning in 15,000 steps, not λ nor the certificate: with the
+  identity abstraction and tightening the certificate is exact (W equalled the exact cost at
+  every update of a traced run), λ was 0 at the end on the two seeds certified throughout (their own
+  cost, 0 and 0.11, well under the target), and unshielded PPO with the same settings ends
+  at −16.2 (−22.4 to −11.7; PPO + Lagrangian unshielded −17.0). The three seeds at −10.9 to
+  −12.0 are those whose own policy was uncertified in most of the last episodes (share
+  0.17–0.27) and the optimistic π_A (itself about −10) ran. A certified policy is only safe,
+  not good: one seed's certified policies walked into the cliff (cost 0 there), averaging
+  −450 and −550 over episodes 400–600 and 600–800.
+  The actions the shield overrode and the learner was credited with (the log-probability
+  recomputed for the executed action, ``sb3.py``) were 1.4–7% of the steps (204–1072 of
+  15,000), and the seeds with the fewest (204, 235) were not the better ones. Mixing with the
+  least-cost π_A loses value here: that π_A avoids cost, not the cliff (−1215 on one seed).
 """
 
 from __future__ import annotations
