@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import torch as th  # noqa: E402
-from stable_baselines3 import DQN, PPO  # noqa: E402
+from stable_baselines3 import A2C, DQN, PPO  # noqa: E402
 from stable_baselines3.common.callbacks import CallbackList  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize  # noqa: E402
 
@@ -33,6 +33,7 @@ from safe_shield_envs.base import TabularEnv  # noqa: E402
 th.set_num_threads(1)
 FACTORED = "AlwaysSafe/Factored-v0"
 SMALL_PPO = {"n_steps": 64, "batch_size": 64, "n_epochs": 4, "learning_rate": 3e-3}
+SMALL_A2C = {"n_steps": 8, "learning_rate": 3e-3}
 SMALL_DQN = {"learning_starts": 64, "train_freq": 1, "buffer_size": 5_000,
              "exploration_fraction": 0.3, "exploration_final_eps": 0.05,
              "target_update_interval": 50, "learning_rate": 3e-3}
@@ -68,7 +69,7 @@ def greedy_action(model) -> int:
 
 @pytest.mark.parametrize(("algorithm", "kwargs", "shielded"),
                          [(PPO, SMALL_PPO, False), (PPO, SMALL_PPO, True),
-                          (DQN, SMALL_DQN, True)])
+                          (A2C, SMALL_A2C, True), (DQN, SMALL_DQN, True)])
 @pytest.mark.parametrize(("lam", "optimum"), [(0.0, 0), (0.7, 1)])
 def test_fixed_lambda_learns_the_lagrangian_optimal_action(algorithm, kwargs, shielded, lam,
                                                            optimum):
@@ -82,8 +83,8 @@ def test_fixed_lambda_learns_the_lagrangian_optimal_action(algorithm, kwargs, sh
             q = model.q_net(model.policy.obs_to_tensor(np.array(0))[0]).numpy()[0]
         np.testing.assert_allclose(q, [1.0 - lam, 0.6], atol=0.05)
     history = callbacks.lagrangian.history_arrays()
-    # One record per rollout of PPO (1000 steps of 64), per episode of DQN.
-    assert len(history["lam"]) >= (15 if algorithm is PPO else 1_000)
+    # One record per rollout of PPO and A2C (1000 steps of 64 or 8), per episode of DQN.
+    assert len(history["lam"]) >= (1_000 if algorithm is DQN else 15)
     assert np.all(history["lam"] == lam)
 
 
