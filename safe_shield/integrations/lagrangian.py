@@ -112,8 +112,10 @@ reproduce the single runs):
   −450 and −550 over episodes 400–600 and 600–800.
   The actions the shield overrode and the learner was credited with (the log-probability
   recomputed for the executed action, ``sb3.py``) were 1.4–7% of the steps (204–1072 of
-  15,000), and the seeds with the fewest (204, 235) were not the better ones. Mixing with the
-  least-cost π_A loses value here: that π_A avoids cost, not the cliff (−1215 on one seed).
+  15,000), and the seeds with the fewest (204, 235) were not the better ones. With mixing and
+  the least-cost π_A the same agent ends at −259 (5 seeds; −15.0 to −33.9 on four, and −1215
+  on the seed whose certified policy kept walking into the cliff): plain PPO with mixing ends
+  at −15.7 (−18.3 to −13.7, 5 seeds).
 """
 
 from __future__ import annotations
