@@ -71,10 +71,15 @@ class SB3Run:
 
     records: list[EpisodeRecord]
     lambdas: list[float] = field(default_factory=list)
+    #: λ when training stopped (the initial λ if it never updated; NaN without the
+    #: Lagrangian).
+    lam: float = math.nan
 
     @property
     def final_lambda(self) -> float:
         """λ after the last episode; NaN for an agent without the Lagrangian."""
+        if not math.isnan(self.lam):
+            return self.lam
         return self.lambdas[-1] if self.lambdas else math.nan
 
 
@@ -164,6 +169,8 @@ def run_sb3(name: str, env: gym.Env, *, episodes: int, seed: int,
     records = recorder.records[:episodes]
     if len(records) != episodes:
         raise RuntimeError(f"{name} ran {len(records)} episodes, expected {episodes}")
-    lambdas = [] if lagrangian is None else \
-        [u.lam for u in lagrangian.history if u.episode < episodes]
-    return SB3Run(records, lambdas)
+    if lagrangian is None:
+        return SB3Run(records)
+    # Per rollout, a run shorter than two rollouts of an unshielded agent never updates λ.
+    return SB3Run(records, [u.lam for u in lagrangian.history if u.episode < episodes],
+                  float(lagrangian.lam))
