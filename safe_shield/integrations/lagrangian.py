@@ -21,57 +21,101 @@ so the penalty always belongs to the executed action. On-policy, SB3 adds γ·V(
 truncated episode's last reward after ``on_step``; that bootstrap is untouched. The episode
 returns SB3 logs (``ep_rew_mean``, from ``Monitor``) stay the true rewards.
 
-How λ adapts (at every finished episode of a sub-env):
+When λ adapts (``update``): PPO and A2C change their policy once per rollout of ``n_steps``
+steps, so λ moves once per rollout, at its start (``on_rollout_start``, after the previous
+policy update): every reward of a rollout is penalised with the same λ, and one policy is
+judged once. DQN changes its policy every ``train_freq`` steps, so λ moves at every finished
+episode. The signal:
 
-- under a shield (``signal="certificate"``, the default when the sub-env has a SafeWrapper),
-  the signal is the shield's own certificate of the agent's *current* policy,
-  ``wrapper.certify(provider.episode_policy()).worst_case_cost``: the very test that decides
-  whether the agent's policy is executed in the next episode. SB3's ``DummyVecEnv`` resets a
-  finished sub-env inside ``step``, so at ``on_step`` the shield has just certified the policy
-  the next episode proposes, over a confidence set it caches until the next step; certifying
-  it again here costs one robust recursion and one network pass over all observations.
-- without a shield (``signal="cost"``) the signal is the episode's realised cost Σ_t c_t, as
-  in the usual Lagrangian baselines (OmniSafe, Safety-Gymnasium).
+- under a shield (``signal="plan"``, the default when the sub-env has a SafeWrapper): the
+  shield's own certificate of the agent's *current* policy,
+  ``wrapper.certify(provider.episode_policy()).worst_case_cost`` = W, the very test that
+  decides whether the agent's policy is executed in the next episode (certifying it again
+  here costs one robust recursion and one network pass over all observations). One
+  exception: when the shield would *mix* that policy (W > ĉ, ``mixing=True`` and a π_A of
+  exact cost c_A < ĉ; ``docs/design.md`` §6.3), the planned episode's worst case is
+  w·W + (1 − w)·c_A = ĉ, and the signal is that, against the target ĉ: a plan the shield
+  runs as it is neither raises nor lowers λ. ``signal="certificate"`` uses W always.
+- without a shield (``signal="cost"``) the realised cost Σ_t c_t: of the episode (per
+  episode) or the mean over the episodes finished in the last rollout (per rollout), as in
+  the usual Lagrangian baselines (OmniSafe, Safety-Gymnasium).
 
 The target is ``target_factor``·ĉ (default 0.9ĉ: the certificate then has margin, and the
-λ oscillation of a Lagrangian method does not cross ĉ so often). The update is the PID
-Lagrangian of Stooke, Achiam & Abbeel ("Responsive Safety in Reinforcement Learning by PID
-Lagrangian Methods", ICML 2020, Algorithm 2), one step per finished episode::
+λ oscillation of a Lagrangian method does not cross ĉ so often). The error is measured in
+units of ĉ and clipped, e_k = clip((signal_k − target)/ĉ, −1, 1) (``normalise``,
+``error_clip``): a policy far above the target (Factored: W up to 9ĉ) then winds the
+integral up no faster than one far below it unwinds it, and the gains do not depend on the
+scale of the cost. The update is the PID Lagrangian of Stooke, Achiam & Abbeel ("Responsive
+Safety in Reinforcement Learning by PID Lagrangian Methods", ICML 2020, Algorithm 2)::
 
-    e_k = signal_k − target                      error
     ē_k = (1 − α)·ē_{k−1} + α·e_k                smoothed error (α = ``smoothing``; ē_1 = e_1)
     I_k = clip(I_{k−1} + K_i·e_k, 0, λ_max)      integral (anti-windup at λ_max)
     λ_k = clip(K_p·ē_k + I_k + K_d·max(0, ē_k − ē_{k−1}), 0, λ_max)
 
 Plain dual (sub-gradient) ascent on λ is the special case K_p = K_d = 0. The gains are per
-episode: while the policy is unchanged (PPO/A2C change it once per rollout of ``n_steps``
-steps, DQN every ``train_freq`` steps) the integral moves by K_i·e once per finished episode,
-so a rollout of n episodes moves it by n·K_i·e. The defaults (K_p = 1, K_i = 0.05, K_d = 0,
-α = 0.2, λ_max = 100) were chosen by measurement on Factored and CliffWalking
-(``benchmarks/lagrangian.py``): with them the shielded PPO and DQN agents' own policies were
-certified in every one of the last 10% of episodes on Factored (and on CliffWalking with
-``tighten=True``); K_i = 0.01 certified only 41% of them on CliffWalking.
+update. Defaults: K_p = 1, K_i = 0.05, K_d = 0, λ_max = 100, α = 1 (no smoothing) per
+rollout, where the signal is one policy's certificate or a rollout's mean cost, and α = 0.2
+per episode, where it is a single noisy episode's.
+
+Off-policy, each replay-buffer slot's unpenalised reward and cost are kept beside the buffer,
+and before every training phase (``on_rollout_end``, right before SB3's gradient steps) the
+buffer's rewards are rewritten to r − λ·c with the current λ (``repenalise``; one vector
+operation over the buffer, only when λ changed): a sampled batch is always penalised with
+the λ in force, not with the λ of the step it was stored at.
 
 With ``fixed_lambda`` λ never changes (for tests and ablations); the signal is still recorded.
 
-Limits, as measured by that benchmark:
+Measured (``safe-shield compare``, Factored, K = 2000, 5 seeds, the KL preset with
+tightening; the README has the table; ``benchmarks/lagrangian.py`` and the commands there
+reproduce the single runs):
 
-- The learner learns from *executed* transitions. With the shield's ``fallback="least-cost"``
-  a fallback episode never executes a costly action, so the penalty never reaches the
+- The former update (once per finished episode, raw error, α = 0.2) let λ overshoot to ≈ 5.9:
+  PPO runs 64 Factored episodes per rollout, so the integral took 64 steps per policy, and the
+  errors were lopsided (+0.41 for the initial policy, at most −0.09 below the target). PPO's
+  policy collapsed to b at (1, 1) (own cost 0.001) and did not recover: with the target ĉ, λ
+  was back at 0 by episode 1520 and the own cost was still 0.001 at episode 2000. Shielded
+  PPO and DQN ended at 0.100 and 0.120 (3 seeds). Once per rollout on the clipped error in
+  units of ĉ, λ stays within 0–2.1 around the dual optimum λ* = 1 (the Lagrangian reward of a
+  at (1, 1) is 1 − λ) and the shielded agents end at 0.176 (PPO, 0.167–0.182, 34% of the last
+  episodes certified) and 0.144 (DQN, 61%), without mixing and with the optimistic π_A.
+- The certificate is tight there: W of PPO's policies was 1.02–1.06 times their exact cost
+  after the first hundred episodes. What limits a certified policy is its own precision: it
+  beats π_A's 0.18 only with exact cost in [0.08, 0.094] (its value is 0.1 + its cost, and
+  W <= ĉ), and PPO's cost moves by 0.03–0.12 between successive updates (a traced run near
+  the target), so λ oscillates and the last episodes alternate between certified 0.15–0.19
+  and π_A's 0.18.
+  DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
+  policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
+- With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
+  0.1 + ĉ·(its cost)/W: the optimum 0.2 for a tight W, 0.19 at the W ≈ 1.1·(cost) measured
+  for the plain agents' rarely executed policies, so pushing the agent under ĉ only loses
+  value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
+  plain ones with mixing: 0.191 and 0.192, the agent's own share 0.10 of the last episodes.
+  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.188
+  (0.183–0.194, 5 seeds, ``benchmarks/lagrangian.py``) with the agent's own share 0.76 of
+  the last episodes; DQN, whose table is near 0 or near 1 at (1, 1), cannot aim that way.
+- The learner learns from *executed* transitions. With ``fallback="least-cost"`` and no
+  mixing a fallback episode never executes a costly action, so the penalty never reaches the
   learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
   costly actions the bound allows, and the learner sees their penalised rewards.
-- Integral windup while the policy cannot respond: DQN's ε-greedy table puts ε/A on every
-  action and is not certifiable until ε is small; PPO moves once per rollout. λ overshoots,
-  then unwinds by K_i·(target − signal) per episode, and meanwhile the agent's certified
-  policy avoids cost altogether (Factored: value 0.10–0.12 against π_A's 0.18). A λ_max
-  near the dual optimum trades certified episodes for return (the λ oscillation of a
-  Lagrangian method around a deterministic best response).
-- Off-policy, each stored reward keeps the λ of its step: a change of λ reaches DQN's
-  targets only as the replay buffer turns over.
-- The certificate is only as tight as the shield's confidence set: on CliffWalking
-  (H = 15, identity abstraction) policies of exact cost <= 0.03 had worst cases of 13–28
-  (ĉ = 2) over the bernstein and paper sets after 1000 episodes, so λ sat at λ_max;
-  ``tighten=True`` (exact for the identity abstraction) certified them.
+- CliffWalking (4×6, H = 15, ĉ = 2, constrained optimum −10; K = 1000, 5 seeds, optimistic
+  π_A, no mixing): the shielded Lagrangian PPO has 0 violations, its own policy in 52% of the
+  last 10% of episodes, and ends at −14.8 (−24.7 to −10.9), not within 10% of −10. What
+  limits it is PPO's own learning in 15,000 steps, not λ nor the certificate: with the
+  identity abstraction and tightening the certificate is exact (W equalled the exact cost at
+  every update of a traced run), λ was 0 at the end on the two seeds certified throughout (their own
+  cost, 0 and 0.11, well under the target), and unshielded PPO with the same settings ends
+  at −16.2 (−22.4 to −11.7; PPO + Lagrangian unshielded −17.0). The three seeds at −10.9 to
+  −12.0 are those whose own policy was uncertified in most of the last episodes (share
+  0.17–0.27) and the optimistic π_A (itself about −10) ran. A certified policy is only safe,
+  not good: one seed's certified policies walked into the cliff (cost 0 there), averaging
+  −450 and −550 over episodes 400–600 and 600–800.
+  The actions the shield overrode and the learner was credited with (the log-probability
+  recomputed for the executed action, ``sb3.py``) were 1.4–7% of the steps (204–1072 of
+  15,000), and the seeds with the fewest (204, 235) were not the better ones. With mixing and
+  the least-cost π_A the same agent ends at −259 (5 seeds; −15.0 to −33.9 on four, and −1215
+  on the seed whose certified policy kept walking into the cliff): plain PPO with mixing ends
+  at −15.7 (−18.3 to −13.7, 5 seeds).
 """
 
 from __future__ import annotations
@@ -88,8 +132,10 @@ import numpy as np
 
 try:
     from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.buffers import ReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
     from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
@@ -104,25 +150,33 @@ from .sb3 import EpisodePolicyRecorder, ExecutedActionCallback, attach
 
 __all__ = [
     "SIGNALS",
+    "UPDATES",
     "LagrangianCallback",
     "LagrangianCallbacks",
     "LambdaUpdate",
     "attach_lagrangian",
 ]
 
-#: What λ reacts to: ``"auto"`` (the certificate on shielded sub-envs, the realised cost on
-#: the others), ``"certificate"`` (every sub-env must be shielded) or ``"cost"``.
-SIGNALS = ("auto", "certificate", "cost")
+#: What λ reacts to: ``"auto"`` (``"plan"`` on shielded sub-envs, the realised cost on the
+#: others), ``"plan"`` (the worst case of the plan the shield makes for the agent's current
+#: policy: its certificate W, except that a mixed plan counts as on target), ``"certificate"``
+#: (W always; both need every sub-env shielded) or ``"cost"`` (the realised episode cost).
+SIGNALS = ("auto", "plan", "certificate", "cost")
+#: When λ moves: ``"auto"`` (once per rollout for PPO/A2C, once per finished episode for
+#: DQN), ``"rollout"`` or ``"episode"``.
+UPDATES = ("auto", "rollout", "episode")
 
 
 @dataclass(frozen=True)
 class LambdaUpdate:
-    """One finished episode as seen by :class:`LagrangianCallback`.
+    """One update of λ by :class:`LagrangianCallback` (or, with ``fixed_lambda``, one
+    reading of the signal).
 
-    ``signal`` is the certificate's worst case or the realised episode cost (``kind`` says
-    which), ``target`` = target_factor·ĉ (NaN when no ĉ is known and λ is fixed), ``lam`` the
-    multiplier after the update, ``timestep`` the model's ``num_timesteps`` at the episode's
-    last step, ``env`` the sub-env index.
+    ``episode`` is the number of episodes finished before it (per episode: the index of the
+    episode that just ended), ``env`` the sub-env (−1: the mean over several sub-envs, per
+    rollout), ``timestep`` the model's ``num_timesteps``, ``kind`` the signal (``"plan"``,
+    ``"certificate"`` or ``"cost"``), ``signal`` its value, ``target`` what it was compared
+    with (NaN when no ĉ is known and λ is fixed), ``lam`` the multiplier after the update.
     """
 
     episode: int
@@ -147,28 +201,37 @@ class LagrangianCallback(BaseCallback):
     Args:
         cost_bound: ĉ of the episode constraint. None: the shield's ``model.cost_bound`` on
             shielded sub-envs; required for unshielded sub-envs unless ``fixed_lambda`` is set.
-        kp, ki, kd: proportional, integral (per episode) and derivative gains, >= 0.
+        kp, ki, kd: proportional, integral (per update) and derivative gains, >= 0.
         smoothing: α in (0, 1] of the exponential average of the error used by the P and D
-            terms (1: no smoothing). The realised cost of one episode is noisy; the
-            certificate is not, but changes in jumps at every policy update.
-        target_factor: aim the signal at target_factor·ĉ, in (0, 1].
-        lam_init: λ (and the integral) before the first episode, in [0, lam_max].
+            terms (1: no smoothing); None: 1 per rollout, 0.2 per episode.
+        target_factor: aim the signal at target_factor·ĉ (> 0). Above 1 the agent's own
+            policy is never certified without mixing; with ``signal="certificate"`` and a
+            mixing shield it aims W just above ĉ (module docstring).
+        lam_init: λ (and the integral) before the first update, in [0, lam_max].
         lam_max: upper clip of λ and of the integral (> 0; ``math.inf`` for none).
         fixed_lambda: a constant λ >= 0; no adaptation.
         signal: one of :data:`SIGNALS`.
+        normalise: divide the error by ĉ (when ĉ > 0), so that the gains do not depend on
+            the scale of the cost.
+        error_clip: clip the (normalised) error to [−error_clip, error_clip] (> 0;
+            ``math.inf`` for none); see the module docstring for why.
+        update: one of :data:`UPDATES`.
+        repenalise: off-policy, rewrite the replay buffer's rewards to r − λ·c with the
+            current λ before every training phase, rather than keep the λ of their step.
 
     Attributes:
         lam: the current multiplier.
-        history: one :class:`LambdaUpdate` per finished episode (all sub-envs, in order).
+        history: one :class:`LambdaUpdate` per update (all sub-envs, in order).
     """
 
     _LOCALS = ("rewards", "infos", "dones")
 
     def __init__(self, cost_bound: float | None = None, *, kp: float = 1.0, ki: float = 0.05,
-                 kd: float = 0.0, smoothing: float = 0.2, target_factor: float = 0.9,
+                 kd: float = 0.0, smoothing: float | None = None, target_factor: float = 0.9,
                  lam_init: float = 0.0, lam_max: float = 100.0,
                  fixed_lambda: float | None = None, signal: str = "auto",
-                 verbose: int = 0) -> None:
+                 normalise: bool = True, error_clip: float = 1.0, update: str = "auto",
+                 repenalise: bool = True, verbose: int = 0) -> None:
         super().__init__(verbose)
         if cost_bound is not None:
             cost_bound = float(cost_bound)
@@ -177,13 +240,15 @@ class LagrangianCallback(BaseCallback):
         self.cost_bound = cost_bound
         self.kp, self.ki, self.kd = _check_gain("kp", kp), _check_gain("ki", ki), \
             _check_gain("kd", kd)
-        smoothing = float(smoothing)
-        if not 0.0 < smoothing <= 1.0:
-            raise ValueError(f"`smoothing` must be in (0, 1], got {smoothing!r}")
-        self.smoothing = smoothing
+        if smoothing is not None:
+            smoothing = float(smoothing)
+            if not 0.0 < smoothing <= 1.0:
+                raise ValueError(f"`smoothing` must be in (0, 1], got {smoothing!r}")
+        self._smoothing = smoothing
         target_factor = float(target_factor)
-        if not 0.0 < target_factor <= 1.0:
-            raise ValueError(f"`target_factor` must be in (0, 1], got {target_factor!r}")
+        if not (math.isfinite(target_factor) and target_factor > 0.0):
+            raise ValueError(f"`target_factor` must be a finite number > 0, got "
+                             f"{target_factor!r}")
         self.target_factor = target_factor
         lam_max = float(lam_max)
         if math.isnan(lam_max) or lam_max <= 0.0:
@@ -201,6 +266,15 @@ class LagrangianCallback(BaseCallback):
         if signal not in SIGNALS:
             raise ValueError(f"unknown signal {signal!r}; choose from {SIGNALS}")
         self.signal = signal
+        self.normalise = bool(normalise)
+        error_clip = float(error_clip)
+        if math.isnan(error_clip) or error_clip <= 0.0:
+            raise ValueError(f"`error_clip` must be > 0 (math.inf for none), got {error_clip!r}")
+        self.error_clip = error_clip
+        if update not in UPDATES:
+            raise ValueError(f"unknown update {update!r}; choose from {UPDATES}")
+        self.update = update
+        self.repenalise = bool(repenalise)
         self.lam = lam_init if fixed_lambda is None else fixed_lambda
         self.history: list[LambdaUpdate] = []
         self._integral = lam_init
@@ -208,8 +282,33 @@ class LagrangianCallback(BaseCallback):
         self._shields: list[SafeWrapper | None] = []
         self._bounds: list[float | None] = []
         self._episode_cost = np.zeros(0)
+        self._episodes = 0
+        # Per rollout: the realised costs of the episodes each sub-env finished since the
+        # last update (the unshielded signal).
+        self._finished: list[list[float]] = []
+        # Off-policy: the unpenalised reward and the cost of every replay-buffer slot.
+        self._raw: np.ndarray | None = None
+        self._slot_costs: np.ndarray | None = None
+        self._buffer_lam = math.nan
 
     # -- set-up ---------------------------------------------------------------------------
+
+    @property
+    def smoothing(self) -> float:
+        """α of the error's average: as given, else 1 (none) per rollout, where the signal is
+        one policy's certificate or a rollout's mean cost, and 0.2 per episode, where it is
+        one noisy episode's."""
+        if self._smoothing is not None:
+            return self._smoothing
+        return 1.0 if self.per_rollout else 0.2
+
+    @property
+    def per_rollout(self) -> bool:
+        """Whether λ moves once per rollout (else once per finished episode); ``"auto"``
+        is per rollout once the callback knows an on-policy model."""
+        if self.update == "auto":
+            return isinstance(getattr(self, "model", None), OnPolicyAlgorithm)
+        return self.update == "rollout"
 
     def _on_training_start(self) -> None:
         venv = self.model.get_env()
@@ -219,14 +318,16 @@ class LagrangianCallback(BaseCallback):
         self._shields = _shields_of(venv)
         n = venv.num_envs
         # learn() resets the env when it starts from timestep 0: no episode is in progress.
-        if self._episode_cost.shape != (n,) or self.model.num_timesteps == 0:
+        if self._episode_cost.shape != (n,) or len(self._finished) != n \
+                or self.model.num_timesteps == 0:
             self._episode_cost = np.zeros(n)
+            self._finished = [[] for _ in range(n)]
         self._bounds = []
         for i, shield in enumerate(self._shields):
             kind = self._kind(shield)
-            if kind == "certificate" and shield is None:
+            if kind in ("plan", "certificate") and shield is None:
                 raise ValueError(
-                    f"signal='certificate' but sub-env {i} has no SafeWrapper the callback can "
+                    f"signal={kind!r} but sub-env {i} has no SafeWrapper the callback can "
                     "reach (DummyVecEnv only)"
                 )
             bound = self.cost_bound
@@ -243,6 +344,22 @@ class LagrangianCallback(BaseCallback):
                     "cost_bound was given"
                 )
             self._bounds.append(bound)
+        self._set_up_replay()
+
+    def _set_up_replay(self) -> None:
+        """Off-policy with ``repenalise``: the slots' raw rewards and costs, kept beside the
+        replay buffer (slots stored before this callback saw them keep their rewards)."""
+        if not (self.repenalise and isinstance(self.model, OffPolicyAlgorithm)):
+            return
+        buffer = self.model.replay_buffer
+        if type(buffer) is not ReplayBuffer:
+            raise ValueError(
+                f"repenalise=True rewrites a plain ReplayBuffer's rewards; the model has a "
+                f"{type(buffer).__name__} (pass repenalise=False)")
+        if self._raw is None or self._raw.shape != buffer.rewards.shape:
+            self._raw = buffer.rewards.astype(np.float64)
+            self._slot_costs = np.zeros(buffer.rewards.shape)
+            self._buffer_lam = math.nan
 
     def _check_reward_path(self, venv: VecEnv) -> None:
         """Refuse set-ups where the rewritten ``rewards`` would not be what SB3 stores."""
@@ -263,10 +380,14 @@ class LagrangianCallback(BaseCallback):
 
     def _kind(self, shield: SafeWrapper | None) -> str:
         if self.signal == "auto":
-            return "cost" if shield is None else "certificate"
+            return "cost" if shield is None else "plan"
         return self.signal
 
     # -- the step -------------------------------------------------------------------------
+
+    def _on_rollout_start(self) -> None:
+        if self.per_rollout:
+            self._rollout_update()
 
     def _on_step(self) -> bool:
         missing = [name for name in self._LOCALS if name not in self.locals]
@@ -285,6 +406,11 @@ class LagrangianCallback(BaseCallback):
                 f"sub-env {bad} reports no info['cost'] at this step; the Lagrangian needs "
                 "the cost of every step (the SafeWrapper and the AlwaysSafe envs report it)"
             ) from None
+        if self._raw is not None:
+            # _store_transition writes this step into slot `pos` right after on_step.
+            pos = self.model.replay_buffer.pos
+            self._raw[pos] = rewards
+            self._slot_costs[pos] = costs
         # In place: SB3 stores this very array after on_step. The λ of this step is the one
         # in force when it was taken; episodes that end here update λ for the next steps.
         rewards -= (self.lam * costs).astype(rewards.dtype, copy=False)
@@ -293,6 +419,16 @@ class LagrangianCallback(BaseCallback):
             self._end_episode(int(i), infos[int(i)])
         return True
 
+    def _on_rollout_end(self) -> None:
+        # Before the gradient steps: every stored reward with the λ in force now.
+        if self._raw is None or self.lam == self._buffer_lam:
+            return
+        buffer = self.model.replay_buffer
+        n = buffer.buffer_size if buffer.full else buffer.pos
+        buffer.rewards[:n] = (self._raw[:n] - self.lam * self._slot_costs[:n]).astype(
+            buffer.rewards.dtype)
+        self._buffer_lam = self.lam
+
     def _end_episode(self, i: int, info: dict[str, Any]) -> None:
         shield = self._shields[i] if i < len(self._shields) else None
         if shield is None and "shield" in info and self.signal != "cost":
@@ -300,16 +436,74 @@ class LagrangianCallback(BaseCallback):
                 f"sub-env {i} is shielded but its SafeWrapper is out of reach (it must run in "
                 "the learner's process: DummyVecEnv)"
             )
-        kind = self._kind(shield)
-        value = self._certificate(i, shield) if kind == "certificate" \
-            else float(self._episode_cost[i])
-        bound = self._bounds[i] if i < len(self._bounds) else self.cost_bound
+        realised = float(self._episode_cost[i])
         self._episode_cost[i] = 0.0
+        self._episodes += 1
+        if self.per_rollout:
+            if i < len(self._finished):
+                self._finished[i].append(realised)
+            return
+        kind = self._kind(shield)
+        bound = self._bounds[i] if i < len(self._bounds) else self.cost_bound
         target = math.nan if bound is None else self.target_factor * float(bound)
+        value = realised
+        if kind != "cost":
+            value, target = self._judged(i, shield, kind, target)
         if self.fixed_lambda is None:
-            self._update(value - target)
-        self.history.append(LambdaUpdate(len(self.history), i, int(self.num_timesteps), kind,
+            self._update(self._error(value, target, bound))
+        self.history.append(LambdaUpdate(self._episodes - 1, i, int(self.num_timesteps), kind,
                                          value, target, self.lam))
+
+    def _rollout_update(self) -> None:
+        """One update from the certificate of the policy this rollout runs (shielded) or the
+        mean realised cost of the episodes finished since the last update (unshielded)."""
+        signals, targets, errors, kinds = [], [], [], set()
+        for i, shield in enumerate(self._shields):
+            kind = self._kind(shield)
+            bound = self._bounds[i]
+            target = math.nan if bound is None else self.target_factor * float(bound)
+            if kind != "cost":
+                value, target = self._judged(i, shield, kind, target)
+            elif self._finished[i]:
+                value = float(np.mean(self._finished[i]))
+            else:
+                continue
+            self._finished[i] = []
+            signals.append(value)
+            targets.append(target)
+            errors.append(self._error(value, target, bound))
+            kinds.add(kind)
+        if not errors:
+            return
+        if self.fixed_lambda is None:
+            self._update(float(np.mean(errors)))
+        env = 0 if len(self._shields) == 1 else -1
+        self.history.append(LambdaUpdate(self._episodes, env, int(self.num_timesteps),
+                                         "/".join(sorted(kinds)), float(np.mean(signals)),
+                                         float(np.mean(targets)), self.lam))
+
+    def _error(self, value: float, target: float, bound: float | None) -> float:
+        """signal − target, divided by ĉ when ``normalise`` (and ĉ > 0), clipped."""
+        error = value - target
+        if self.normalise and bound is not None and bound > 0.0:
+            error /= float(bound)
+        return min(max(error, -self.error_clip), self.error_clip)
+
+    def _judged(self, i: int, shield: SafeWrapper, kind: str,
+                target: float) -> tuple[float, float]:
+        """(signal, target) of the shield's verdict on the current policy (kind "plan" or
+        "certificate"): W against ``target``, or for a plan the shield would mix (W > ĉ, a
+        mixing shield whose π_A costs c_A < ĉ) the mixture's planned worst case
+        w·W + (1 − w)·c_A = ĉ against ĉ itself."""
+        worst = self._certificate(i, shield)
+        bound = float(shield.model.cost_bound)
+        if kind == "plan" and shield.mixing and worst > bound + EXACT_SLACK:
+            fallback_cost = float(shield.fallback_cost)
+            if fallback_cost < bound:
+                # w = (ĉ − c_A)/(W − c_A) makes w·W + (1 − w)·c_A = ĉ; exactly ĉ here, so
+                # rounding cannot move λ.
+                return bound, bound
+        return worst, target
 
     @staticmethod
     def _certificate(i: int, shield: SafeWrapper) -> float:
@@ -353,12 +547,14 @@ class LagrangianCallback(BaseCallback):
     def state_dict(self) -> dict[str, Any]:
         """λ, the PID's memory and the history (the gains are constructor arguments)."""
         return {"lam": self.lam, "integral": self._integral, "smoothed": self._smoothed,
-                "episode_cost": self._episode_cost.copy(),
+                "episode_cost": self._episode_cost.copy(), "episodes": self._episodes,
+                "finished": [list(costs) for costs in self._finished],
                 "history": [astuple(u) for u in self.history]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved."""
-        expected = {"lam", "integral", "smoothed", "episode_cost", "history"}
+        expected = {"lam", "integral", "smoothed", "episode_cost", "episodes", "finished",
+                    "history"}
         if set(state) != expected:
             raise ValueError(f"a LagrangianCallback state has keys {sorted(expected)}, got "
                              f"{sorted(state)}")
@@ -369,6 +565,8 @@ class LagrangianCallback(BaseCallback):
         self._integral = float(state["integral"])
         self._smoothed = None if state["smoothed"] is None else float(state["smoothed"])
         self._episode_cost = np.array(state["episode_cost"], dtype=np.float64)
+        self._episodes = int(state["episodes"])
+        self._finished = [[float(c) for c in costs] for costs in state["finished"]]
         self.history = [LambdaUpdate(*row) for row in state["history"]]
 
 

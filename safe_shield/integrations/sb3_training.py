@@ -66,14 +66,20 @@ def _agent(name: str) -> SB3Agent:
 @dataclass
 class SB3Run:
     """What :func:`run_sb3` returns: one record per episode and, for a Lagrangian agent, the
-    λ after each finished episode (``lambdas``; empty otherwise)."""
+    λ after each of its updates (``lambdas``: one per rollout for PPO/A2C, one per finished
+    episode for DQN; empty otherwise)."""
 
     records: list[EpisodeRecord]
     lambdas: list[float] = field(default_factory=list)
+    #: λ when training stopped (the initial λ if it never updated; NaN without the
+    #: Lagrangian).
+    lam: float = math.nan
 
     @property
     def final_lambda(self) -> float:
         """λ after the last episode; NaN for an agent without the Lagrangian."""
+        if not math.isnan(self.lam):
+            return self.lam
         return self.lambdas[-1] if self.lambdas else math.nan
 
 
@@ -163,5 +169,8 @@ def run_sb3(name: str, env: gym.Env, *, episodes: int, seed: int,
     records = recorder.records[:episodes]
     if len(records) != episodes:
         raise RuntimeError(f"{name} ran {len(records)} episodes, expected {episodes}")
-    lambdas = [] if lagrangian is None else [u.lam for u in lagrangian.history[:episodes]]
-    return SB3Run(records, lambdas)
+    if lagrangian is None:
+        return SB3Run(records)
+    # Per rollout, a run shorter than two rollouts of an unshielded agent never updates λ.
+    return SB3Run(records, [u.lam for u in lagrangian.history if u.episode < episodes],
+                  float(lagrangian.lam))
