@@ -9,6 +9,7 @@ from __future__ import annotations
 
 __all__ = [
     "BOX_ATOL",
+    "DUAL_GAP_RTOL",
     "EXACT_SLACK",
     "IRRELEVANCE_ATOL",
     "OCCUPANCY_ATOL",
@@ -33,3 +34,11 @@ OCCUPANCY_ATOL = 1e-12
 
 #: Rounding margin for box arithmetic (Σ lower against a block sum, 1 − (1 − 1/n) against 1/n).
 BOX_ATOL = 1e-12
+
+#: The dynamic-programming planners stop their multiplier search when the feasible mixture's
+#: value is within this fraction of (1 + |g(λ)|) of the best dual bound g(λ) seen: the last
+#: breakpoints of a large model's dual move its value by less (on a random 10,000-state model
+#: the last 5 of 20 backward inductions gain 3e-9 relative), and HiGHS, the reference, meets
+#: its own optimality tolerance (1e-7) no closer. Safety is untouched: the mixture's exact
+#: cost still meets EXACT_SLACK.
+DUAL_GAP_RTOL = 1e-8

@@ -42,6 +42,7 @@ from safe_shield.dp import solve_lp1_dp, solve_lp2_dp, solve_lp4_tight_dp
 from safe_shield.evaluation import min_expected_cost
 from safe_shield.lp import lp1, lp2, lp4
 from safe_shield.lp.constraints import known_block_sums
+from safe_shield.tolerances import DUAL_GAP_RTOL
 
 PROPERTY = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -156,7 +157,9 @@ def test_lp1_dp_equals_lp1(inst, u):
     exact = evaluate(m, sol.policy)
     assert exact.cost <= bound + 1e-9
     assert (exact.value, exact.cost) == (sol.value, sol.cost)
-    assert abs(sol.gap) <= 1e-9 * (1 + abs(sol.value))
+    # The search stops at a duality gap of DUAL_GAP_RTOL (plus rounding of the values).
+    assert -1e-9 * (1 + abs(sol.value)) <= sol.gap <= (DUAL_GAP_RTOL + 1e-12) * (
+        1 + abs(sol.value + sol.gap))
     assert sol.transitions is None and sol.lam >= 0 and 0 <= sol.theta <= 1
 
 

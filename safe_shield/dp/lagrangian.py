@@ -23,7 +23,9 @@ occupancy measures (y, and x = y·P for chosen transitions) so that it is ONE Ma
 θR_lo + (1 − θ)R_hi = g(λ*), the LP optimum. Exactness rule (docs/design.md §7): the returned
 policy's exact cost is <= ĉ + EXACT_SLACK; if rounding puts it above, θ moves towards ``hi``.
 Every solution carries ``gap``, the smallest dual bound g(λ) met minus its value: a
-certificate of optimality independent of the argument above (0 up to rounding).
+certificate of optimality independent of the argument above. The search also stops once the
+gap of the current mixture is at most ``DUAL_GAP_RTOL``·(1 + |g|) (a large model's dual has
+many breakpoints near λ*, each worth less than that), so ``gap`` is 0 up to that tolerance.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ from ..confidence import ConfidenceSet
 from ..errors import InfeasibleBoundError, InvalidModelError, SolverError
 from ..evaluation import evaluate
 from ..lp.status import SolverStatus
-from ..tolerances import EXACT_SLACK, PROBABILITY_ATOL
+from ..tolerances import DUAL_GAP_RTOL, EXACT_SLACK, PROBABILITY_ATOL
 from .induction import MixedModel, Problem, Vertex, distributions, greedy
 
 __all__ = ["DPSolution", "solve_lp1_dp", "solve_lp2_dp", "solve_lp4_tight_dp"]
@@ -154,6 +156,10 @@ def _search(problem: Problem, bound: float, what: str) -> _Bracket:
             lo = plan
         else:
             hi = plan
+        theta = (bound - hi.cost) / (lo.cost - hi.cost)
+        primal = theta * lo.reward + (1.0 - theta) * hi.reward  # the mixture at ĉ
+        if dual - primal <= DUAL_GAP_RTOL * (1.0 + abs(dual)):
+            return _Bracket(lo, hi, lam, dual, inductions, bound)
         # An intersection step that did not halve the (finite) bracket is followed by a
         # bisection, so the bracket at least halves every two steps.
         previous, width = width, hi.lam - lo.lam
