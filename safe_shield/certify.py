@@ -733,18 +733,27 @@ def robust_cost(policy: np.ndarray, lower: np.ndarray, upper: np.ndarray, costs:
     The boxes are first stored by what can carry mass (:class:`SparseBoxes`), so each step
     costs one sort of V_{t+1} and work in the number of explicit successors, not S² A.
     """
-    h, n_s, n_a = policy.shape
+    boxes, group = dense_boxes(lower, upper, blocks if block_mass is not None else None,
+                               block_mass)
+    return robust_recursion(policy, boxes, group, costs, initial, blocks, block_initial)
+
+
+def dense_boxes(lower: np.ndarray, upper: np.ndarray, groups: np.ndarray | None = None,
+                block_mass: np.ndarray | None = None) -> tuple[SparseBoxes, np.ndarray]:
+    """The fill's store of dense (S, A, S) boxes and the block of each successor: one block
+    (Σ p = 1) without ``groups``, else ``groups`` (= φ, (S,)) with each block's mass fixed by
+    ``block_mass`` (S, A, S̄)."""
+    n_s, n_a = np.shape(lower)[:2]
     lower2 = np.asarray(lower).reshape(n_s * n_a, n_s)
     upper2 = np.asarray(upper).reshape(n_s * n_a, n_s)
-    if block_mass is None:
+    if groups is None:
         group = np.zeros(n_s, dtype=np.int64)
         remaining = (1.0 - lower2.sum(axis=-1))[:, None]  # one block
     else:
-        group = np.asarray(blocks)
+        group = np.asarray(groups)
         mass = np.asarray(block_mass).reshape(n_s * n_a, -1)
         remaining = mass - block_sums(lower2, group, mass.shape[-1])
-    boxes = SparseBoxes.from_dense(lower2, upper2, group, remaining)
-    return robust_recursion(policy, boxes, group, costs, initial, blocks, block_initial)
+    return SparseBoxes.from_dense(lower2, upper2, group, remaining), group
 
 
 def robust_recursion(policy: np.ndarray, boxes: SparseBoxes, group: np.ndarray,

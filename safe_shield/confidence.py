@@ -314,9 +314,8 @@ class ConfidenceSet:
         wanted: a tightened table has them, one from counts has not; ``block_mass`` is not
         read).
         """
-        from .certify import SparseBoxes, block_sums
+        from .certify import dense_boxes
 
-        n_s, n_a = self.n_states, self.n_actions
         # A table's blocks are the ones it was built with: one for a set from counts, the
         # abstraction's for a tightened one. Asked otherwise, the dense boxes are filled.
         if self.table is not None and self.table.tight == (phi is not None):
@@ -324,16 +323,7 @@ class ConfidenceSet:
         cached = self.__dict__.get("_fill_boxes")
         if cached is not None and cached[0] is phi:
             return cached[1]
-        lower2 = np.asarray(self.lower).reshape(n_s * n_a, n_s)
-        upper2 = np.asarray(self.upper).reshape(n_s * n_a, n_s)
-        if phi is None:
-            group = np.zeros(n_s, dtype=np.int64)
-            remaining = (1.0 - lower2.sum(axis=-1))[:, None]  # one block
-        else:
-            group = np.asarray(phi)
-            mass = np.asarray(block_mass).reshape(n_s * n_a, -1)
-            remaining = mass - block_sums(lower2, group, mass.shape[-1])
-        result = SparseBoxes.from_dense(lower2, upper2, group, remaining), group
+        result = dense_boxes(self.lower, self.upper, phi, block_mass)
         object.__setattr__(self, "_fill_boxes", (phi, result))
         return result
 

@@ -18,7 +18,7 @@ from ..confidence import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError
 from ..tolerances import EXACT_SLACK, PROBABILITY_ATOL
 from .provider import PolicyProvider
-from .spaces import StateIndex
+from .spaces import StateIndex, _show
 
 __all__ = ["checked_distribution", "checked_initial", "checked_step"]
 
@@ -40,14 +40,6 @@ def _flag(value: Any) -> bool | None:
     if isinstance(value, (int, np.integer)) and value in (0, 1):
         return bool(value)
     return None
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, np.ndarray):
-        return str(value)
-    if isinstance(value, np.generic):
-        return repr(value.item())
-    return repr(value)
 
 
 def checked_step(env_name: str, state: int, action: int, t: int, output: tuple,
