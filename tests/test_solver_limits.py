@@ -97,12 +97,18 @@ def _signal_after(seconds: float, signum: int) -> list[float]:
 def test_ctrl_c_stops_a_long_highs_solve_at_once(path: str) -> None:
     lp = _program(path)
     assert (lp.n_columns > IPM_COLUMNS) == (path == "ipm")
-    sent = _signal_after(1.0, signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt):
-        lp.solve("highs")
-    latency = time.monotonic() - sent[0]
-    assert latency < 2.0, f"the solve returned {latency:.2f} s after SIGINT"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Python's own Ctrl-C handler, as in a terminal (a test run launched in the background of
+    # a non-interactive shell inherits SIGINT ignored, which the solver rightly respects).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        sent = _signal_after(1.0, signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            lp.solve("highs")
+        latency = time.monotonic() - sent[0]
+        assert latency < 2.0, f"the solve returned {latency:.2f} s after SIGINT"
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 class _Stop(Exception):

@@ -64,12 +64,19 @@ def _env() -> dict[str, str]:
         [str(ROOT), str(ROOT / "envs"), os.environ.get("PYTHONPATH", "")]))
 
 
+def _interruptible() -> None:
+    """In the child before exec: SIGINT back to its default. A test run launched in the
+    background of a non-interactive shell inherits SIGINT ignored, and a command started so
+    rightly keeps ignoring it; the test is about a command started from a terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(out: Path, workers: int = 2) -> tuple[subprocess.Popen, list[int]]:
     """Start the command and wait until its workers run tasks; returns it and all children."""
     proc = subprocess.Popen([sys.executable, "-m", "safe_shield.cli", *COMMAND, "--workers",
                              str(workers), "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(),
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_interruptible)
     deadline = time.monotonic() + 60
     while len(_workers(proc.pid)) < (workers if workers > 1 else 0):
         assert proc.poll() is None, proc.communicate()
