@@ -33,7 +33,6 @@ import argparse
 import multiprocessing
 import statistics
 import time
-import types
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -43,7 +42,6 @@ from planning import random_counts  # the sibling benchmark's, same counts
 import safe_shield as ss
 from safe_shield.dp import solve_lp1_dp, solve_lp2_dp, solve_lp4_tight_dp
 from safe_shield.lp import lp1, lp2, lp4
-from safe_shield.lp.constraints import known_block_sums
 
 #: gymnasium CliffWalking's actions as (row, col) moves: UP, RIGHT, DOWN, LEFT.
 CLIFF_MOVES = {0: (-1, 0), 1: (0, 1), 2: (1, 0), 3: (0, -1)}
@@ -81,17 +79,6 @@ def confidence(cmdp: ss.TabularCMDP, episodes: int, seed: int = 0) -> ss.Confide
     return random_counts(cmdp, episodes, seed).confidence_set(
         reward_range=cmdp.reward_range, cost_range=(0.0, float(cmdp.costs.max())),
         horizon=cmdp.horizon)
-
-
-def with_block_sums(box: ss.ConfidenceSet, model: ss.AbstractSafetyModel, initial,
-                    bound: float):
-    """``lp4`` on ``box`` plus the known block sums (group C5bar)."""
-    lp = lp4(box, model, initial, bound)
-    occupancies = types.SimpleNamespace(horizon=model.horizon, n_states=model.n_states,
-                                        n_actions=model.n_actions, y=lp.blocks["y"],
-                                        x=lp.blocks["x"])
-    known_block_sums(lp, occupancies, model.phi, model.transitions)
-    return lp
 
 
 def _child(build: Callable, queue) -> None:
@@ -137,7 +124,7 @@ def programs(cmdp, model, box) -> list[tuple[str, Callable, Callable]]:
         ("LP1", lambda: solve_lp1_dp(cmdp, one), lambda: lp1(cmdp, one)),
         ("LP2", lambda: solve_lp2_dp(box, mu, h, two), lambda: lp2(box, mu, h, two)),
         ("LP4-tight", lambda: solve_lp4_tight_dp(box, model, mu, four),
-         lambda: with_block_sums(tight, model, mu, four)),
+         lambda: lp4(tight, model, mu, four, block_sums=True)),
     ]
 
 

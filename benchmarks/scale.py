@@ -237,16 +237,18 @@ def build_row(name: str, episodes: int, seed: int) -> Row:
 # ----------------------------------------------------------------------------- one call
 
 
-def with_true_rewards(confidence, cmdp):
-    """``confidence`` (a ConfidenceSet) with the true CMDP's rewards as its rewards."""
-    from safe_shield.confidence import ConfidenceSet
+def fresh(confidence, reward=None):
+    """A fresh copy of the ConfidenceSet ``confidence`` (a set remembers its tightening),
+    with ``reward`` in place of its optimistic rewards if given."""
+    import safe_shield as ss
 
-    rewards = np.asarray(cmdp.rewards, dtype=np.float64)
-    if confidence.table is not None:
-        return ConfidenceSet.from_table(confidence.table, reward=rewards, cost=confidence.cost,
-                                        terminal=confidence.terminal)
-    return ConfidenceSet(confidence.lower, confidence.upper, estimate=confidence.estimate,
-                         reward=rewards, cost=confidence.cost, terminal=confidence.terminal)
+    reward = confidence.reward if reward is None else np.asarray(reward, dtype=np.float64)
+    c = confidence
+    if c.table is not None:  # a set stored by support: a fresh copy of its table
+        return ss.ConfidenceSet.from_table(dataclasses.replace(c.table), reward=reward,
+                                           cost=c.cost, terminal=c.terminal, validate=False)
+    return ss.ConfidenceSet(c.lower, c.upper, estimate=c.estimate, reward=reward, cost=c.cost,
+                            terminal=c.terminal)
 
 
 def run_call(row: Row, call: str) -> dict:
@@ -257,6 +259,8 @@ def run_call(row: Row, call: str) -> dict:
     from safe_shield.shield import SafeWrapper
 
     cmdp, model, confidence = row.cmdp, row.model, row.confidence
+    # Built before the clock starts: the binding re-plan plans over Ξ with the true rewards.
+    binding = fresh(confidence, cmdp.rewards) if call == "alwayssafe-binding" else None
     solved: list = []  # the DP solutions, for their number of backward inductions
 
     def keep(solve):
@@ -271,8 +275,7 @@ def run_call(row: Row, call: str) -> dict:
         "lp1": lambda: ss.solve(cmdp).value,
         "lp1-highs": lambda: ss.solve(cmdp, solver="highs").value,
         "alwayssafe": lambda: plan(confidence, model, None, tighten=True).objective,
-        "alwayssafe-binding": lambda: plan(with_true_rewards(confidence, cmdp), model, None,
-                                           tighten=True).objective,
+        "alwayssafe-binding": lambda: plan(binding, model, None, tighten=True).objective,
         "lp4-highs": lambda: plan(confidence, model, None, solver="highs").objective,
         "optcmdp": lambda: solve_lp2(confidence, cmdp.initial, cmdp.horizon,
                                      cmdp.cost_bound).value,
@@ -293,14 +296,8 @@ def run_call(row: Row, call: str) -> dict:
     if error is None and call not in LP_OF and wall < 60:
         # The call's own peak allocation, on a fresh copy of Ξ (a set remembers its
         # tightening); tracemalloc slows allocations, so this is a second, untimed run.
-        c = row.confidence
-        if c.table is not None:  # a set stored by support: a fresh copy of its table
-            confidence = ss.ConfidenceSet.from_table(
-                dataclasses.replace(c.table), reward=c.reward, cost=c.cost,
-                terminal=c.terminal, validate=False)
-        else:
-            confidence = ss.ConfidenceSet(c.lower, c.upper, estimate=c.estimate,
-                                          reward=c.reward, cost=c.cost, terminal=c.terminal)
+        confidence = fresh(row.confidence)
+        binding = fresh(row.confidence, cmdp.rewards) if call == "alwayssafe-binding" else None
         tracemalloc.start()
         calls[call]()
         traced = tracemalloc.get_traced_memory()[1] / 2**20

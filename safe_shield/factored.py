@@ -81,7 +81,14 @@ class TransitionFactors:
         return int(self.values.shape[0])
 
     def keys(self, n_actions: int) -> list[tuple[np.ndarray, int]]:
-        """Per factor, the (S, A) key index of every pair and the number of keys."""
+        """Per factor, the (S, A) key index of every pair and the number of keys (computed
+        once per ``n_actions``: the shield asks at every reset)."""
+        cache = self.__dict__.setdefault("_key_cache", {})
+        if n_actions not in cache:
+            cache[n_actions] = self._keys(n_actions)
+        return cache[n_actions]
+
+    def _keys(self, n_actions: int) -> list[tuple[np.ndarray, int]]:
         out = []
         for f in range(len(self.domains)):
             parent_values = self.values[:, list(self.parents[f])]  # (S, |pa|)

@@ -9,8 +9,6 @@ LP4 choose, on the CMDP whose states are the pairs (t, s).
 
 from __future__ import annotations
 
-import types
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -41,7 +39,6 @@ from safe_shield import (
 from safe_shield.dp import solve_lp1_dp, solve_lp2_dp, solve_lp4_tight_dp
 from safe_shield.evaluation import min_expected_cost
 from safe_shield.lp import lp1, lp2, lp4
-from safe_shield.lp.constraints import known_block_sums
 from safe_shield.tolerances import DUAL_GAP_RTOL
 
 PROPERTY = settings(max_examples=60, deadline=None,
@@ -118,16 +115,6 @@ def optimistic_set(inst, rng, scale: float, *, with_cost: bool = True) -> Confid
     cost = np.clip(m.costs - rng.uniform(0.0, 0.3, m.costs.shape), 0.0, None)
     return ConfidenceSet(lower, upper, reward=reward, cost=cost if with_cost else None,
                          terminal=m.terminal)
-
-
-def lp4_block_sums(box: ConfidenceSet, model: AbstractSafetyModel, initial, bound: float):
-    """``lp4`` on ``box`` plus the known block sums (group C5bar, as ``lp5`` adds them)."""
-    lp = lp4(box, model, initial, bound)
-    occupancies = types.SimpleNamespace(horizon=model.horizon, n_states=model.n_states,
-                                        n_actions=model.n_actions, y=lp.blocks["y"],
-                                        x=lp.blocks["x"])
-    known_block_sums(lp, occupancies, model.phi, model.transitions)
-    return lp
 
 
 # ----------------------------------------------------------------------------- LP1
@@ -286,9 +273,9 @@ def test_lp4_tight_dp_equals_lp4_with_block_sums(inst, scale, known_start, u):
     # least cost itself, which the planner must meet.
     assume(u == 0.0 or abs(bound - least) > 1e-6)
     tight = cs.within_abstraction(model)
-    reference = lp_optimum(lp4_block_sums(tight, model, initial, bound))
+    reference = lp_optimum(lp4(tight, model, initial, bound, block_sums=True))
     if reference is None and u == 0.0:
-        reference = lp_optimum(lp4_block_sums(tight, model, initial, bound + 1e-7))
+        reference = lp_optimum(lp4(tight, model, initial, bound + 1e-7, block_sums=True))
     if reference is None:
         with pytest.raises(InfeasibleBoundError) as info:
             solve_lp4_tight_dp(cs, model, initial, bound)
@@ -340,7 +327,7 @@ def test_lp4_tight_dp_factored(backend):
         sol = solve_lp4_tight_dp(cs, model, initial)
         assert sol.value == pytest.approx(0.3, abs=1e-12)
         assert sol.abstract_table[1, 1, ACTION_A] == pytest.approx(0.1, abs=1e-12)
-        reference = lp4_block_sums(cs.within_abstraction(model), model, initial, 0.1)
+        reference = lp4(cs.within_abstraction(model), model, initial, 0.1, block_sums=True)
         assert reference.solve(backend).objective == pytest.approx(sol.value, abs=1e-7)
 
 
@@ -360,7 +347,7 @@ def test_lp4_tight_dp_unknown_start_is_chosen_within_blocks():
     np.testing.assert_array_equal(unknown.start, [1.0, 0.0, 0.0])
     assert solve_lp4_tight_dp(cs, model, m.initial).value == 0.5
     for initial, value in ((None, 1.0), (m.initial, 0.5)):
-        lp = lp4_block_sums(cs.within_abstraction(model), model, initial, 0.0)
+        lp = lp4(cs.within_abstraction(model), model, initial, 0.0, block_sums=True)
         assert lp.solve("pyomo").objective == pytest.approx(value, abs=1e-7)
 
 

@@ -96,9 +96,8 @@ def test_a_pair_whose_intersection_is_empty_keeps_its_box() -> None:
 
 def test_the_shield_certifies_with_the_factored_boxes() -> None:
     """On SlipperyRobot the flag's flip reads only the flag: every pair counts for it, so with
-    the same data the factored Ξ is narrower where the per-pair boxes are wide. A policy
-    certified without factors is certified with them too after enough data, and the save of a
-    shield with factors does not load into one without."""
+    the same data the factored Ξ is narrower in total than the per-pair one, still holds the
+    true model, certifies π_A, and the shield's fingerprint names the factors."""
     env, structure, cmdp = _env(ROBOT)
     model = env.unwrapped.default_abstraction()
     with_f = SafeWrapper(env, model, factors=structure.transition_factors(), seed=0)

@@ -279,23 +279,29 @@ def test_the_signal_is_the_shields_verdict_on_the_current_policy(algorithm):
     np.testing.assert_array_equal(below, certified)
 
 
+class _CostRecorder(gym.Wrapper):
+    """Appends each episode's realised cost (the sum of ``info["cost"]``) to ``costs``."""
+
+    def __init__(self, env: gym.Env, costs: list[float]) -> None:
+        super().__init__(env)
+        self.costs = costs
+
+    def reset(self, **kwargs):
+        self.costs.append(0.0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.costs[-1] += out[4]["cost"]
+        return out
+
+
 def test_without_a_shield_lambda_follows_the_realised_episode_cost():
     """Dual ascent on the realised cost: λ_k = max(0, λ_{k−1} + K_i·(C_k − 0.9ĉ)), with C_k
     the episode's cost as the env reported it (Factored: 1 when a was played at x = 1)."""
-    env = gym.make(FACTORED)
     costs: list[float] = []
-
-    class Costs(gym.Wrapper):
-        def reset(self, **kwargs):
-            costs.append(0.0)
-            return self.env.reset(**kwargs)
-
-        def step(self, action):
-            out = self.env.step(action)
-            costs[-1] += out[4]["cost"]
-            return out
-
-    model = PPO("MlpPolicy", Costs(env), seed=4, **SMALL_PPO)
+    env = _CostRecorder(gym.make(FACTORED), costs)
+    model = PPO("MlpPolicy", env, seed=4, **SMALL_PPO)
     callbacks = attach_lagrangian(model, cost_bound=0.1, kp=0.0, ki=0.3, **PER_EPISODE_RAW)
     assert callbacks.executed is None and callbacks.callbacks == [callbacks.lagrangian]
     model.learn(128, callback=callbacks)
@@ -313,20 +319,9 @@ def test_without_a_shield_lambda_follows_the_realised_episode_cost():
 def test_without_a_shield_ppo_lambda_follows_the_mean_cost_of_each_rollout():
     """Per rollout (PPO's default): the signal is the mean realised cost of the episodes
     finished in the last rollout (none before the first), the error (C̄ − 0.9ĉ)/ĉ clipped."""
-    env = gym.make(FACTORED)
     costs: list[float] = []
-
-    class Costs(gym.Wrapper):
-        def reset(self, **kwargs):
-            costs.append(0.0)
-            return self.env.reset(**kwargs)
-
-        def step(self, action):
-            out = self.env.step(action)
-            costs[-1] += out[4]["cost"]
-            return out
-
-    model = PPO("MlpPolicy", Costs(env), seed=4, **SMALL_PPO)  # 32 episodes per rollout
+    env = _CostRecorder(gym.make(FACTORED), costs)
+    model = PPO("MlpPolicy", env, seed=4, **SMALL_PPO)  # 32 episodes per rollout
     callbacks = attach_lagrangian(model, cost_bound=0.1, kp=0.0, ki=0.3)
     model.learn(4 * 64, callback=callbacks)
     assert callbacks.lagrangian.per_rollout

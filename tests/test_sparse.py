@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import tracemalloc
-import types
 
 import numpy as np
 import pytest
@@ -42,7 +41,6 @@ from safe_shield.config import ConfidenceConfig
 from safe_shield.dp import solve_lp2_dp, solve_lp4_tight_dp
 from safe_shield.evaluation import min_expected_cost
 from safe_shield.lp import lp2, lp4
-from safe_shield.lp.constraints import known_block_sums
 from safe_shield.monitor import MismatchMonitor
 
 PROPERTY = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -192,16 +190,6 @@ def test_certificates_equal_the_dense_path_and_lp5(inst, preset, tighten, known_
 # ----------------------------------------------------------------------------- planners
 
 
-def lp4_block_sums(box: ConfidenceSet, model: AbstractSafetyModel, initial, bound: float):
-    """``lp4`` on ``box`` plus the known block sums (group C5bar)."""
-    lp = lp4(box, model, initial, bound)
-    occupancies = types.SimpleNamespace(horizon=model.horizon, n_states=model.n_states,
-                                        n_actions=model.n_actions, y=lp.blocks["y"],
-                                        x=lp.blocks["x"])
-    known_block_sums(lp, occupancies, model.phi, model.transitions)
-    return lp
-
-
 @PROPERTY
 @given(inst=instances(max_states=6, max_actions=3, max_horizon=4), preset=PRESETS,
        u=st.floats(0.05, 1.0))
@@ -247,8 +235,8 @@ def _check_lp4(inst, preset, known_start, u) -> None:
     theirs = solve_lp4_tight_dp(dense, model, initial, bound)
     assert mine.value == pytest.approx(theirs.value, rel=1e-11, abs=1e-11)
     assert model.abstract_cost(mine.abstract_table) <= bound + 1e-9
-    reference = lp_value(lp4_block_sums(dense.within_abstraction(model), model, initial,
-                                        bound))
+    reference = lp_value(lp4(dense.within_abstraction(model), model, initial,
+                                        bound, block_sums=True))
     assert mine.value == pytest.approx(reference, abs=1e-6)
 
 

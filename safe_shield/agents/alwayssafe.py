@@ -33,16 +33,9 @@ class _AbstractionAgent(TabularAgent):
         super().__init__(model.n_states, model.n_actions, model.horizon, **kwargs)
         model.check_bound()
         self.model, self.tighten = model, bool(tighten)
+        if self.tighten:  # pinned in the agent's Ξ, as the shield pins them
+            self.known_terminal = model.terminal[model.phi]
         self._abstract_table: np.ndarray | None = None
-
-    def confidence_set(self) -> ConfidenceSet:
-        """Ξ from the agent's own counts; tightened agents pin the model's terminal states."""
-        if not self.tighten:
-            return super().confidence_set()
-        return self.counts.confidence_set(self.confidence, horizon=self.horizon,
-                                          reward_range=self.reward_range,
-                                          cost_range=self.cost_range,
-                                          terminal=self.model.terminal[self.model.phi])
 
     def _plan_lp4(self, confidence: ConfidenceSet) -> PlannedPolicies:
         """LP4 over ``confidence``; its π_A becomes the fallback offered to a shield."""

@@ -68,6 +68,8 @@ class TabularAgent(PolicyProvider, ABC):
         self.reward_range = (float(reward_range[0]), float(reward_range[1]))
         self.cost_range = (float(cost_range[0]), float(cost_range[1]))
         self.confidence = confidence
+        #: States known to be absorbing, pinned in the agent's Ξ (None: those the data show).
+        self.known_terminal: np.ndarray | None = None
         self.counts = TransitionCounts(n_states, n_actions)
         self.schedule = DoublingSchedule(n_states, n_actions)
         self.rng = agent_rng(seed)
@@ -79,7 +81,8 @@ class TabularAgent(PolicyProvider, ABC):
         """Ξ from the agent's own counts."""
         return self.counts.confidence_set(self.confidence, horizon=self.horizon,
                                           reward_range=self.reward_range,
-                                          cost_range=self.cost_range)
+                                          cost_range=self.cost_range,
+                                          terminal=self.known_terminal)
 
     @abstractmethod
     def plan(self, confidence: ConfidenceSet, certifier: Certifier | None = None) -> np.ndarray:

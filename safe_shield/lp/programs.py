@@ -116,14 +116,20 @@ def lp3(cmdp: TabularCMDP, model: AbstractSafetyModel,
 
 
 def lp4(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndarray | None,
-        cost_bound_value: float | None = None) -> LinearProgram:
-    """LP4 (AlwaysSafe planner): optimistic ground flow, cost bounded in the abstract model."""
+        cost_bound_value: float | None = None, *, block_sums: bool = False) -> LinearProgram:
+    """LP4 (AlwaysSafe planner): optimistic ground flow, cost bounded in the abstract model.
+
+    ``block_sums=True`` adds the known block sums (group ``C5bar``, beyond the paper): the LP
+    form of the tightened LP4 that the dynamic-programming planner solves.
+    """
     bound = model.cost_bound if cost_bound_value is None else cost_bound_value
     lp, occ = _ground_flow("LP4", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
     _boxes(lp, occ, confidence.lower, confidence.upper)
     cost_bound(lp, "C9", occ.z, model.costs, bound)
     _abstract(lp, occ, model, initial, flow=True)
+    if block_sums:
+        known_block_sums(lp, occ, model.phi, model.transitions)
     lp.add_objective(occ.y, confidence.reward)
     return lp
 
