@@ -24,6 +24,7 @@ from .confidence import ConfidenceSet
 from .dp import solve_lp4_tight_dp
 from .errors import SolverError
 from .lp import lp4
+from .lp.one_to_one import holds_in_boxes, is_one_to_one, lp4_one_to_one, relabelled_transitions
 from .lp.status import SolverStatus
 from .planning import least_cost_abstract_policy, solve_within_bound
 from .policy import occupancy_to_policy
@@ -74,13 +75,16 @@ class PolicyChoice:
 
 def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndarray | None,
          cost_bound: float | None = None, *, tighten: bool = False,
-         solver: str | None = None) -> PlannedPolicies:
+         solver: str | None = None, reduce_one_to_one: bool = True) -> PlannedPolicies:
     """Solve LP4 with bound ``cost_bound`` (default ĉ) and extract π_A and π_G.
 
     ``tighten=False`` is the paper's LP4 over Ξ, solved as an LP (``solver`` "highs", the
-    default there, or "pyomo"). ``tighten=True`` plans over Ξ intersected with the known block
-    sums, where LP4 is an LP2 with the exact abstract cost, solved by dynamic programming
-    (``solver`` "dp", the default there; :func:`safe_shield.dp.solve_lp4_tight_dp`).
+    default there, or "pyomo"); where φ is one-to-one (``reduce_one_to_one``, default) first
+    as its relaxation, LP1 of the relabelled abstract model, whose optimum is LP4's when P̄
+    lies in every box it reaches (:mod:`safe_shield.lp.one_to_one`), else as LP4 in full.
+    ``tighten=True`` plans over Ξ intersected with the known block sums, where LP4 is an LP2
+    with the exact abstract cost, solved by dynamic programming (``solver`` "dp", the default
+    there; :func:`safe_shield.dp.solve_lp4_tight_dp`).
     Raises :class:`InfeasibleBoundError` when the abstract model cannot meet the bound, and
     :class:`SolverError` (status :attr:`SolverStatus.INFEASIBLE`) when the boxes of the
     untightened LP4 admit no flow consistent with P̄.
@@ -97,6 +101,10 @@ def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndar
                                found.value, bound, found.seconds)
     if tighten:
         raise ValueError("the tightened LP4 is solved by dynamic programming: solver='dp'")
+    if reduce_one_to_one and is_one_to_one(model):
+        planned = _plan_one_to_one(confidence, model, initial, bound, solver)
+        if planned is not None:
+            return planned
     occupancy: dict[str, np.ndarray] = {}
 
     def solve_at(b: float) -> tuple[np.ndarray, float, float]:
@@ -107,6 +115,26 @@ def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndar
     table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound)
     return PlannedPolicies(occupancy_to_policy(occupancy["y"]), table, model.lift(table),
                            objective, bound, seconds)
+
+
+def _plan_one_to_one(confidence: ConfidenceSet, model: AbstractSafetyModel,
+                     initial: np.ndarray | None, bound: float,
+                     solver: str) -> PlannedPolicies | None:
+    """LP4 through its relaxation on y alone (φ one-to-one), or None when P̄ leaves a box the
+    relaxation's optimum reaches and LP4 itself must decide (:mod:`safe_shield.lp.one_to_one`)."""
+    occupancy: dict[str, np.ndarray] = {}
+
+    def solve_at(b: float) -> tuple[np.ndarray, float, float]:
+        solution = lp4_one_to_one(confidence, model, initial, b).solve(solver)
+        occupancy["z"] = solution["z"]
+        return occupancy_to_policy(solution["z"]), solution.objective, solution.seconds
+
+    table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound)
+    ground = occupancy["z"][:, model.phi]  # y, as φ is one-to-one
+    if not holds_in_boxes(confidence, relabelled_transitions(model), ground):
+        return None
+    lifted = model.lift(table)
+    return PlannedPolicies(lifted, table, lifted, objective, bound, seconds)
 
 
 def _plan_or_fallback(confidence: ConfidenceSet, model: AbstractSafetyModel,
