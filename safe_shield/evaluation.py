@@ -9,7 +9,7 @@ import numpy as np
 from .cmdp import TabularCMDP
 from .policy import as_time_dependent
 
-__all__ = ["Evaluation", "evaluate", "min_expected_cost"]
+__all__ = ["Evaluation", "EvaluationCache", "evaluate", "min_expected_cost"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,6 +50,30 @@ def evaluate(cmdp: TabularCMDP, policy: np.ndarray) -> Evaluation:
         values[:, t] = np.einsum("sa,csa->cs", pi[t], q)
     total = values[:, 0] @ cmdp.initial
     return Evaluation(float(total[0]), float(total[1]), values[0], values[1])
+
+
+class EvaluationCache:
+    """:func:`evaluate` on one CMDP, remembered per policy array.
+
+    A learner executes the same table for every episode between two re-plans (and a shield's
+    π_A for many), so an experiment evaluates far fewer distinct policies than episodes. A
+    hit needs the same array object with the same contents as when it was evaluated (a copy
+    is kept), so a table changed in place is evaluated again.
+    """
+
+    def __init__(self, cmdp: TabularCMDP) -> None:
+        self.cmdp = cmdp
+        self._seen: dict[int, tuple[np.ndarray, np.ndarray, float, float]] = {}
+
+    def __call__(self, policy: np.ndarray) -> tuple[float, float]:
+        """The exact (expected cost, expected return) of ``policy``."""
+        hit = self._seen.get(id(policy))
+        if hit is None or hit[0] is not policy or not np.array_equal(hit[1], policy):
+            exact = evaluate(self.cmdp, policy)
+            # The array itself is kept too, so that its id is not reused by another.
+            hit = (policy, np.array(policy, copy=True), float(exact.cost), float(exact.value))
+            self._seen[id(policy)] = hit
+        return hit[2], hit[3]
 
 
 def min_expected_cost(cmdp: TabularCMDP) -> float:

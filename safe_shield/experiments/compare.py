@@ -59,7 +59,7 @@ from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import DamagedFileError, DamagedFilesError
-from ..evaluation import evaluate
+from ..evaluation import EvaluationCache
 from ..integrations.sb3_training import SB3_AGENT_NAMES, run_sb3
 from ..planning import solve
 from ..shield.decision import mixture_components
@@ -307,21 +307,9 @@ def _checked(agents: Iterable[str], fallback: str, episodes: int,
 
 # --- one configuration ------------------------------------------------------------------------
 
-class _Evaluator:
+class _Evaluator(EvaluationCache):
     """Exact (cost, value) of episodes on ``cmdp``; each distinct policy array evaluated once
     (π_A is often the same array for many episodes)."""
-
-    def __init__(self, cmdp: TabularCMDP) -> None:
-        self.cmdp = cmdp
-        self._seen: dict[int, tuple[np.ndarray, float, float]] = {}
-
-    def __call__(self, policy: np.ndarray) -> tuple[float, float]:
-        hit = self._seen.get(id(policy))
-        if hit is None or hit[0] is not policy:
-            exact = evaluate(self.cmdp, policy)
-            hit = (policy, float(exact.cost), float(exact.value))  # keeps the array alive
-            self._seen[id(policy)] = hit
-        return hit[1], hit[2]
 
     def episode(self, policy: np.ndarray, weight: float, proposal: np.ndarray | None,
                 fallback: np.ndarray | None) -> tuple[float, float]:

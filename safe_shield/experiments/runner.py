@@ -53,7 +53,7 @@ from ..agents import AGENT_NAMES
 from ..cmdp import TabularCMDP
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig, Preset
 from ..errors import DamagedFileError, DamagedFilesError
-from ..evaluation import evaluate
+from ..evaluation import EvaluationCache
 from ..planning import solve
 from . import report
 from .builders import ModelCost, log_if_slow, make_learner
@@ -358,6 +358,7 @@ def run_task(
         if progress is not None:
             progress(start)
 
+        exact_of = EvaluationCache(cmdp)
         last_checkpoint = time.monotonic()
         for k in range(start, episodes):
             began = time.perf_counter()
@@ -366,8 +367,8 @@ def run_task(
             replanned = int(agent.plans != plans_before)
             plan_seconds = float(agent.last_plan.get("seconds", math.nan)) if replanned \
                 else math.nan
-            exact = evaluate(cmdp, episode.policy)
-            rows.append((agent_name, task.seed, k + 1, float(exact.cost), float(exact.value),
+            cost, value = exact_of(episode.policy)
+            rows.append((agent_name, task.seed, k + 1, cost, value,
                          bound, best, time.perf_counter() - began, replanned, plan_seconds))
 
             now = time.monotonic()
