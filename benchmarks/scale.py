@@ -16,8 +16,8 @@ Each row is an environment at a horizon H; each column one call, run in its own 
   of a random policy from an unknown start;
 - ``wrapper``: ``SafeWrapper(env, model)`` (its least-cost fallback π_A is planned here);
 - ``lp1-highs`` and ``lp4-highs``: the LP path (LP1 by ``solve(..., solver="highs")``, the
-  paper's LP4 by ``plan(..., solver="highs")``), stopped after ``--lp-timeout`` seconds and
-  reported as a ratio to the DP call.
+  paper's LP4 in full by ``plan(..., solver="highs", reduce_one_to_one=False)``), stopped
+  after ``--lp-timeout`` seconds and reported as a ratio to the DP call.
 
 The confidence set is the KL preset over the counts of ``--episodes`` uniformly random
 episodes. Every call reports wall time, CPU time (``time.process_time``: the machine may be
@@ -276,7 +276,8 @@ def run_call(row: Row, call: str) -> dict:
         "lp1-highs": lambda: ss.solve(cmdp, solver="highs").value,
         "alwayssafe": lambda: plan(confidence, model, None, tighten=True).objective,
         "alwayssafe-binding": lambda: plan(binding, model, None, tighten=True).objective,
-        "lp4-highs": lambda: plan(confidence, model, None, solver="highs").objective,
+        "lp4-highs": lambda: plan(confidence, model, None, solver="highs",
+                                  reduce_one_to_one=False).objective,
         "optcmdp": lambda: solve_lp2(confidence, cmdp.initial, cmdp.horizon,
                                      cmdp.cost_bound).value,
         "certify": lambda: ss.worst_case_cost(row.policy, confidence, model,
