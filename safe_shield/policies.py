@@ -23,7 +23,7 @@ from .certify import Certificate, worst_case_cost
 from .confidence import ConfidenceSet
 from .dp import solve_lp4_tight_dp
 from .errors import SolverError
-from .lp import lp4
+from .lp import LinearProgram, LPSolution, lp4
 from .lp.one_to_one import holds_in_boxes, is_one_to_one, lp4_one_to_one, relabelled_transitions
 from .lp.status import SolverStatus
 from .planning import least_cost_abstract_policy, solve_within_bound
@@ -105,32 +105,34 @@ def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndar
         planned = _plan_one_to_one(confidence, model, initial, bound, solver)
         if planned is not None:
             return planned
-    occupancy: dict[str, np.ndarray] = {}
+    table, objective, seconds, solution = _solve_lp(
+        lambda b: lp4(confidence, model, initial, b), model, bound, solver)
+    return PlannedPolicies(occupancy_to_policy(solution["y"]), table, model.lift(table),
+                           objective, bound, seconds)
+
+
+def _solve_lp(build: Callable[[float], LinearProgram], model: AbstractSafetyModel,
+              bound: float, solver: str) -> tuple[np.ndarray, float, float, LPSolution]:
+    """Solve ``build(b)`` at ``bound``, tightened until π_A (read off z) meets it exactly
+    (:func:`~safe_shield.planning.solve_within_bound`): (π_A, objective, seconds, solution)."""
+    last: dict[str, LPSolution] = {}
 
     def solve_at(b: float) -> tuple[np.ndarray, float, float]:
-        solution = lp4(confidence, model, initial, b).solve(solver)
-        occupancy["y"] = solution["y"]
+        last["solution"] = solution = build(b).solve(solver)
         return occupancy_to_policy(solution["z"]), solution.objective, solution.seconds
 
     table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound)
-    return PlannedPolicies(occupancy_to_policy(occupancy["y"]), table, model.lift(table),
-                           objective, bound, seconds)
+    return table, objective, seconds, last["solution"]
 
 
 def _plan_one_to_one(confidence: ConfidenceSet, model: AbstractSafetyModel,
                      initial: np.ndarray | None, bound: float,
                      solver: str) -> PlannedPolicies | None:
-    """LP4 through its relaxation on y alone (φ one-to-one), or None when P̄ leaves a box the
+    """LP4 through its relaxation on z alone (φ one-to-one), or None when P̄ leaves a box the
     relaxation's optimum reaches and LP4 itself must decide (:mod:`safe_shield.lp.one_to_one`)."""
-    occupancy: dict[str, np.ndarray] = {}
-
-    def solve_at(b: float) -> tuple[np.ndarray, float, float]:
-        solution = lp4_one_to_one(confidence, model, initial, b).solve(solver)
-        occupancy["z"] = solution["z"]
-        return occupancy_to_policy(solution["z"]), solution.objective, solution.seconds
-
-    table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound)
-    ground = occupancy["z"][:, model.phi]  # y, as φ is one-to-one
+    table, objective, seconds, solution = _solve_lp(
+        lambda b: lp4_one_to_one(confidence, model, initial, b), model, bound, solver)
+    ground = solution["z"][:, model.phi]  # y, as φ is one-to-one
     if not holds_in_boxes(confidence, relabelled_transitions(model), ground):
         return None
     lifted = model.lift(table)
