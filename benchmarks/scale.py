@@ -17,7 +17,10 @@ Each row is an environment at a horizon H; each column one call, run in its own 
 - ``wrapper``: ``SafeWrapper(env, model)`` (its least-cost fallback π_A is planned here);
 - ``lp1-highs`` and ``lp4-highs``: the LP path (LP1 by ``solve(..., solver="highs")``, the
   paper's LP4 in full by ``plan(..., solver="highs", reduce_one_to_one=False)``), stopped
-  after ``--lp-timeout`` seconds and reported as a ratio to the DP call.
+  after ``--lp-timeout`` seconds and reported as a ratio to the DP call;
+- ``lp4-paper``: the paper's LP4 as its (untightened) AlwaysSafe agent plans it,
+  ``plan(...)`` with the defaults: through the relaxation of :mod:`safe_shield.lp.one_to_one`
+  where φ is one-to-one (the cliff rows), else LP4 in full; also a ratio to the DP call.
 
 The confidence set is the KL preset over the counts of ``--episodes`` uniformly random
 episodes. Every call reports wall time, CPU time (``time.process_time``: the machine may be
@@ -54,9 +57,9 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 CALLS = ("lp1", "alwayssafe", "alwayssafe-binding", "optcmdp", "certify", "wrapper",
-         "lp1-highs", "lp4-highs")
+         "lp1-highs", "lp4-highs", "lp4-paper")
 #: The DP call each LP call is compared with.
-LP_OF = {"lp1-highs": "lp1", "lp4-highs": "alwayssafe"}
+LP_OF = {"lp1-highs": "lp1", "lp4-highs": "alwayssafe", "lp4-paper": "alwayssafe"}
 ROWS = tuple(f"{env}:{h}" for env in ("frozenlake4x4", "frozenlake8x8", "cliff")
              for h in (20, 50, 100)) + ("taxi:50", "taxi:200", "random:1000", "random:3000",
                                             "random:10000")
@@ -278,6 +281,7 @@ def run_call(row: Row, call: str) -> dict:
         "alwayssafe-binding": lambda: plan(binding, model, None, tighten=True).objective,
         "lp4-highs": lambda: plan(confidence, model, None, solver="highs",
                                   reduce_one_to_one=False).objective,
+        "lp4-paper": lambda: plan(confidence, model, None).objective,
         "optcmdp": lambda: solve_lp2(confidence, cmdp.initial, cmdp.horizon,
                                      cmdp.cost_bound).value,
         "certify": lambda: ss.worst_case_cost(row.policy, confidence, model,
