@@ -90,6 +90,34 @@ def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndar
     untightened LP4 admit no flow consistent with P̄.
     """
     bound = model.cost_bound if cost_bound is None else float(cost_bound)
+    return _plan(_Programs(confidence, model, initial), bound, tighten=tighten, solver=solver,
+                 reduce_one_to_one=reduce_one_to_one)
+
+
+class _Programs:
+    """The LP4 programs over one Ξ, model and start, each built once: π_α's loop and the
+    exactness rule's re-solves change only the cost row C9 (of LP4 and of its one-to-one
+    relaxation), so later bounds re-use the program with that row re-bounded."""
+
+    def __init__(self, confidence: ConfidenceSet, model: AbstractSafetyModel,
+                 initial: np.ndarray | None) -> None:
+        self.confidence, self.model, self.initial = confidence, model, initial
+        self._built: dict[Callable, LinearProgram] = {}
+
+    def at(self, program: Callable[..., LinearProgram], bound: float) -> LinearProgram:
+        """``program(confidence, model, initial, bound)``, built on the first call."""
+        built = self._built.get(program)
+        if built is None:
+            built = program(self.confidence, self.model, self.initial, bound)
+            self._built[program] = built
+            return built
+        return built.with_bounds("C9", upper=[bound])
+
+
+def _plan(programs: _Programs, bound: float, *, tighten: bool, solver: str | None,
+          reduce_one_to_one: bool = True) -> PlannedPolicies:
+    """:func:`plan` at ``bound`` over the Ξ, model and start of ``programs``."""
+    confidence, model, initial = programs.confidence, programs.model, programs.initial
     model.check_bound(bound)
     solver = solver or ("dp" if tighten else "highs")
     if solver == "dp":
@@ -102,11 +130,11 @@ def plan(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndar
     if tighten:
         raise ValueError("the tightened LP4 is solved by dynamic programming: solver='dp'")
     if reduce_one_to_one and is_one_to_one(model):
-        planned = _plan_one_to_one(confidence, model, initial, bound, solver)
+        planned = _plan_one_to_one(programs, bound, solver)
         if planned is not None:
             return planned
     table, objective, seconds, solution = _solve_lp(
-        lambda b: lp4(confidence, model, initial, b), model, bound, solver)
+        lambda b: programs.at(lp4, b), model, bound, solver)
     return PlannedPolicies(occupancy_to_policy(solution["y"]), table, model.lift(table),
                            objective, bound, seconds)
 
@@ -125,26 +153,24 @@ def _solve_lp(build: Callable[[float], LinearProgram], model: AbstractSafetyMode
     return table, objective, seconds, last["solution"]
 
 
-def _plan_one_to_one(confidence: ConfidenceSet, model: AbstractSafetyModel,
-                     initial: np.ndarray | None, bound: float,
-                     solver: str) -> PlannedPolicies | None:
+def _plan_one_to_one(programs: _Programs, bound: float, solver: str) -> PlannedPolicies | None:
     """LP4 through its relaxation on z alone (φ one-to-one), or None when P̄ leaves a box the
     relaxation's optimum reaches and LP4 itself must decide (:mod:`safe_shield.lp.one_to_one`)."""
+    model = programs.model
     table, objective, seconds, solution = _solve_lp(
-        lambda b: lp4_one_to_one(confidence, model, initial, b), model, bound, solver)
+        lambda b: programs.at(lp4_one_to_one, b), model, bound, solver)
     ground = solution["z"][:, model.phi]  # y, as φ is one-to-one
-    if not holds_in_boxes(confidence, relabelled_transitions(model), ground):
+    if not holds_in_boxes(programs.confidence, relabelled_transitions(model), ground):
         return None
     lifted = model.lift(table)
     return PlannedPolicies(lifted, table, lifted, objective, bound, seconds)
 
 
-def _plan_or_fallback(confidence: ConfidenceSet, model: AbstractSafetyModel,
-                      initial: np.ndarray | None, bound: float,
-                      solver: str | None, tighten: bool) -> PlannedPolicies | None:
+def _plan_or_fallback(programs: _Programs, bound: float, solver: str | None,
+                      tighten: bool) -> PlannedPolicies | None:
     """LP4, or None when its boxes admit no flow consistent with the known P̄ (infeasible)."""
     try:
-        return plan(confidence, model, initial, bound, tighten=tighten, solver=solver)
+        return _plan(programs, bound, tighten=tighten, solver=solver)
     except SolverError as error:
         if error.status is not SolverStatus.INFEASIBLE:
             raise
@@ -180,8 +206,8 @@ def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
     solved by dynamic programming (:func:`plan`). ``tighten=False`` is the paper's own LP4 and
     test.
     """
-    planned = _plan_or_fallback(confidence, model, initial, bound_factor * model.cost_bound,
-                                solver, tighten)
+    planned = _plan_or_fallback(_Programs(confidence, model, initial),
+                                bound_factor * model.cost_bound, solver, tighten)
     if planned is None:
         return _abstract_only(model, bound_factor, 1)
     certificate = _certifier(confidence, model, initial, method, certify, tighten)(planned.ground)
@@ -210,10 +236,11 @@ def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
     last: PlannedPolicies | None = None
     certificate: Certificate | None = None
     min_cost = model.min_cost()
+    programs = _Programs(confidence, model, initial)
     solves = 0
     while solves < max_iterations and beta * c_hat >= min_cost:
         # βĉ below the least abstract cost is Algorithm 2's "LP4 infeasible" exit (line 4).
-        planned = _plan_or_fallback(confidence, model, initial, beta * c_hat, solver, tighten)
+        planned = _plan_or_fallback(programs, beta * c_hat, solver, tighten)
         solves += 1
         if planned is None:
             break

@@ -65,6 +65,17 @@ def test_lp1_factored_example_2_1(solver, p, c_hat, horizon):
     np.testing.assert_allclose(sol.policy.sum(axis=-1), 1.0, atol=1e-12)
 
 
+def test_with_bounds_resolves_at_another_bound():
+    # Ex. 2.1 again: the value is ĉ + (1 − p) for ĉ <= p, so re-bounding C1 of the program
+    # built at ĉ = 0.1 to 0.3 must give 0.3 + 0.1, and leave the original program alone.
+    program = lp1(factored_cmdp(0.9, 2, 0.1))
+    moved = program.with_bounds("C1", upper=[0.3])
+    assert moved.solve().objective == pytest.approx(0.3 + 0.1, abs=1e-7)
+    assert program.solve().objective == pytest.approx(0.1 + 0.1, abs=1e-7)
+    with pytest.raises(ValueError, match="'C1' has 1 rows, got 2 upper"):
+        program.with_bounds("C1", upper=[0.3, 0.4])
+
+
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_lp1_simple_concave_envelope(solver):
     # In Simple every state is reached deterministically given the number of MOVEs made so

@@ -10,6 +10,7 @@ The solve paths live in :mod:`~safe_shield.lp.solvers`, which does not depend on
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -129,6 +130,23 @@ class LinearProgram:
         group = ConstraintGroup(name, matrix, lower, upper, index, index_names, description)
         self.groups[name] = group
         return group
+
+    def with_bounds(self, name: str, *, lower: np.ndarray | None = None,
+                    upper: np.ndarray | None = None) -> LinearProgram:
+        """A copy in which group ``name`` has other row bounds; everything else is shared
+        (re-solving at another cost bound need not rebuild the program)."""
+        group = self.groups[name]
+        changed = {}
+        for key, given in (("lower", lower), ("upper", upper)):
+            if given is not None:
+                values = np.asarray(given, dtype=np.float64).ravel()
+                if values.size != group.n_rows:
+                    raise ValueError(f"group {name!r} has {group.n_rows} rows, got {values.size}"
+                                     f" {key} bounds")
+                changed[key] = values
+        groups = {**self.groups, name: dataclasses.replace(group, **changed)}
+        return LinearProgram(self.name, self.sense, dict(self.blocks), groups,
+                             list(self._objective), list(self._zero))
 
     def add_objective(self, block: VariableBlock, coefficients: np.ndarray) -> None:
         """Add ``Σ coefficients * block`` to the objective."""
