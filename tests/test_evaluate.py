@@ -8,7 +8,7 @@ import pytest
 
 from safe_shield.cmdp import TabularCMDP
 from safe_shield.errors import InvalidPolicyError
-from safe_shield.evaluation import evaluate, min_expected_cost
+from safe_shield.evaluation import EvaluationCache, evaluate, min_expected_cost
 
 
 def two_state_chain(
@@ -159,6 +159,19 @@ def test_evaluations_compare_by_identity() -> None:
     pi = random_policy(np.random.default_rng(5), m)
     a, b = evaluate(m, pi), evaluate(m, pi)
     assert a == a and a != b
+
+
+def test_evaluation_cache_follows_the_table_not_the_name() -> None:
+    # Closed form of the chain (q = 1, H = 3): "move at once" earns 0 + 2 + 2 at cost 1,
+    # "stay" earns 1 + 1 + 1 at cost 0.
+    m = two_state_chain(1.0, 3)
+    move = np.tile([[0.0, 1.0], [1.0, 0.0]], (3, 1, 1))
+    exact = EvaluationCache(m)
+    assert exact(move) == (1.0, 4.0)
+    assert exact(move) == (1.0, 4.0)  # the same table again
+    move[:, 0] = [1.0, 0.0]  # changed in place: now "stay"
+    assert exact(move) == (0.0, 3.0)
+    assert exact(move.copy()) == (0.0, 3.0)  # another array with the same table
 
 
 def test_policy_is_not_mutated() -> None:
