@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ._validation import as_array, check_cost_bound, check_distributions
 from .abstraction import AbstractSafetyModel
@@ -115,6 +116,22 @@ def _bincount(index: np.ndarray, weights: np.ndarray, size: int) -> np.ndarray:
     return np.bincount(index, weights, minlength=size).astype(np.float64, copy=False)
 
 
+def _scaled(weight: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``weight`` (m,) times the rows of ``x`` (m,) or (m, k)."""
+    return weight * x if x.ndim == 1 else weight[:, None] * x
+
+
+def _add_rows(out: np.ndarray, rows: np.ndarray, terms: np.ndarray) -> None:
+    """``out[rows] += terms`` with repeated rows summed; ``out`` (N,) or (N, k)."""
+    if not rows.size:
+        return
+    if out.ndim == 1:
+        out += _bincount(rows, terms, out.shape[0])
+        return
+    for j in range(out.shape[1]):  # bincount takes one column of weights at a time
+        out[:, j] += _bincount(rows, terms[:, j], out.shape[0])
+
+
 @dataclass(frozen=True)
 class _Flat:
     """Masses at fill positions listed one by one: ``weight`` at ``pos`` for ``pair``; and
@@ -144,15 +161,26 @@ class _Flat:
                    np.concatenate([np.repeat(weight[short], counts), part[has_part]]),
                    pair[long], start[long], stop[long], weight[long])
 
-    def totals(self, ranked: np.ndarray, n_pairs: int) -> np.ndarray:
-        """(P,): each pair's Σ weight · ranked[pos], for ``ranked`` (n,)."""
-        out = _bincount(self.pair, self.weight * ranked[self.pos], n_pairs)
-        if self.long_pair.size:
-            cumulative = np.zeros(ranked.size + 1)
-            np.cumsum(ranked, out=cumulative[1:])
-            np.add.at(out, self.long_pair, self.long_weight
-                      * (cumulative[self.long_stop] - cumulative[self.long_start]))
-        return out
+    def long_terms(self) -> bool:
+        """Whether there are long runs (:meth:`long_totals`)."""
+        return self.long_pair.size > 0
+
+    def long_totals(self, ranked: np.ndarray) -> np.ndarray:
+        """Each long run's weight times Σ ranked over [start, stop): (L,) or (L, k) for
+        ``ranked`` (n,) or (n, k)."""
+        cumulative = np.zeros((ranked.shape[0] + 1,) + ranked.shape[1:])
+        np.cumsum(ranked, axis=0, out=cumulative[1:])
+        return _scaled(self.long_weight,
+                       cumulative[self.long_stop] - cumulative[self.long_start])
+
+    def terms(self, ranked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pair, term): each entry's pair and weight · ranked[pos] (long runs summed), for
+        ``ranked`` (n,) or (n, k)."""
+        pair, term = self.pair, _scaled(self.weight, ranked[self.pos])
+        if self.long_terms():
+            pair = np.concatenate([pair, self.long_pair])
+            term = np.concatenate([term, self.long_totals(ranked)])
+        return pair, term
 
     def spread(self, pair_weight: np.ndarray, n: int) -> np.ndarray:
         """(n,): Σ over entries of weight · pair_weight[pair] at each position."""
@@ -182,10 +210,10 @@ class _Padded:
     pos: np.ndarray
     weight: np.ndarray
 
-    def totals(self, ranked: np.ndarray, n_pairs: int) -> np.ndarray:
-        """(P,): each pair's Σ weight · ranked[pos], for ``ranked`` (n,)."""
-        return _bincount(self.pair, np.einsum("rm,rm->r", self.weight, ranked[self.pos]),
-                         n_pairs)
+    def terms(self, ranked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pair, term): each row's pair and Σ weight · ranked[pos], for ``ranked`` (n,) or
+        (n, k)."""
+        return self.pair, np.einsum("rm,rm...->r...", self.weight, ranked[self.pos])
 
     def spread(self, pair_weight: np.ndarray, n: int) -> np.ndarray:
         """(n,): Σ over entries of weight · pair_weight[pair] at each position."""
@@ -378,6 +406,29 @@ class SparseBoxes:
     def has_rest_lower(self) -> bool:
         """Whether some rest box has a positive lower bound (the tightening makes some)."""
         return self.rest_lower_max > 0
+
+    def free_rows(self) -> sp.csr_matrix | None:
+        """The free pairs' fill (its entries; long runs apart) as an (N, n) matrix over fill
+        positions: it is the same in every order, so each row's sum is one sparse product
+        (built on first use; None when there is none)."""
+        if "_free_rows" not in self.__dict__:
+            free = self.free
+            matrix = None
+            if free.pair.size:
+                matrix = sp.csr_matrix((free.weight, (self.pair_row[free.pair], free.pos)),
+                                       shape=(self.n_rows, self.n_succ))
+            object.__setattr__(self, "_free_rows", matrix)
+        return self.__dict__["_free_rows"]
+
+    def rest_rows(self) -> sp.csr_matrix:
+        """(N, G): each pair's rest lower bound at (row, block), so that the matrix times
+        the blocks' sums of values is what the rest lower bounds add to each row (built on
+        first use)."""
+        if "_rest_rows" not in self.__dict__:
+            object.__setattr__(self, "_rest_rows", sp.csr_matrix(
+                (self.rest_lower, (self.pair_row, self.pair_group)),
+                shape=(self.n_rows, self.group_start.size - 1)))
+        return self.__dict__["_rest_rows"]
 
     @classmethod
     def from_dense(cls, lower: np.ndarray, upper: np.ndarray, groups: np.ndarray,
@@ -623,39 +674,41 @@ class BoxFill:
         """``p · values`` for every row: (N,), or (N, k) for ``values`` (n, k).
 
         The values of a run are summed term by term, as the dense fill's dot product does; a
-        difference of prefix sums over the whole order would lose digits to cancellation.
+        difference of prefix sums over the whole order would lose digits to cancellation
+        (only runs longer than :data:`LONG_RUN` use them). All k columns go through each
+        product at once: the free pairs' fill is one sparse product over fill positions
+        (:meth:`SparseBoxes.free_rows`), and the other pairs' terms are added to their rows
+        directly, with no array over all pairs.
         """
         values = np.asarray(values, dtype=np.float64)
         b = self.boxes
         if b.dense_rows.size == b.n_rows:  # every row dense: two products
             return b.dense_lower @ values + self.dense_extra @ values[self.order]
-        if values.ndim == 1:
-            return self._apply(values)
-        out = np.empty((self.boxes.n_rows,) + values.shape[1:])
-        columns = values.reshape(values.shape[0], -1)
-        for j in range(columns.shape[1]):  # one contiguous column at a time is fastest
-            out.reshape(out.shape[0], -1)[:, j] = self._apply(np.ascontiguousarray(
-                columns[:, j]))
-        return out
-
-    def _apply(self, values: np.ndarray) -> np.ndarray:
-        """:meth:`apply` for ``values`` (n,)."""
-        b = self.boxes
+        if values.ndim > 2:
+            flat = self.apply(values.reshape(values.shape[0], -1))
+            return flat.reshape((b.n_rows,) + values.shape[1:])
         ranked = values[self.order]
-        n_pairs = b.n_pairs
-        pair = b.free.totals(ranked, n_pairs)
-        pair += self.runs.totals(ranked, n_pairs)
-        rest = None
-        if b.has_rest_lower:  # rest_lower times the values of the block's rest
-            rest = _bincount(b.groups, values, b.group_start.size - 1)[b.pair_group]
+        free = b.free_rows()
+        if free is None:
+            out = np.zeros((b.n_rows,) + values.shape[1:])
+        else:
+            out = np.asarray(free @ ranked, dtype=np.float64)
+        pairs, terms = [], []
+        if b.free.long_terms():
+            pairs.append(b.free.long_pair)
+            terms.append(b.free.long_totals(ranked))
+        pair, term = self.runs.terms(ranked)
+        pairs.append(pair)
+        terms.append(term)
         for group, cols, mass in self.explicit:
-            at_cols = values[cols]  # (E, K)
-            pair[group.pair] += np.einsum("ek,ek->e", mass, at_cols)
-            if rest is not None:
-                rest[group.pair] -= np.einsum("ek,ek->e", group.valid, at_cols)
-        if rest is not None:
-            pair += b.rest_lower * rest
-        out = pair if b.one_per_row else _bincount(b.pair_row, pair, b.n_rows)
+            pairs.append(group.pair)
+            terms.append(np.einsum("ek,ek...->e...", self._explicit_mass(group, mass),
+                                   values[cols]))
+        _add_rows(out, b.pair_row[np.concatenate(pairs)], np.concatenate(terms))
+        if b.has_rest_lower:  # rest_lower times the values of the pair's block
+            sums = np.zeros((b.group_start.size - 1,) + values.shape[1:])
+            _add_rows(sums, b.groups, values)
+            out += b.rest_rows() @ sums
         if self.dense_extra is not None:
             out[b.dense_rows] = b.dense_lower @ values + self.dense_extra @ ranked
         return out
