@@ -209,30 +209,53 @@ def _weights(lam: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([1.0, -float(lam)]), np.array([0.0, -1.0])
 
 
+def _combine(x: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``x[..., 0] · weights[0] + x[..., 1] · weights[1]`` (faster than ``x @ weights``)."""
+    return weights[0] * x[..., 0] + weights[1] * x[..., 1]
+
+
 def _best_first(primary: np.ndarray, secondary: np.ndarray, tol: float,
-                group: np.ndarray) -> np.ndarray:
-    """Indices sorted by ``group``, then decreasing ``primary``, ties by ``secondary``.
+                group: np.ndarray, hint: np.ndarray | None = None) -> np.ndarray:
+    """Indices sorted by ``group``, then decreasing ``primary``, ties by decreasing
+    ``secondary``, then by index.
 
     Values of ``primary`` closer than ``tol`` to their neighbour in sorted order count as
-    tied: states with equal values in exact arithmetic (e.g. the least cost to go of two
-    ground states of one block) differ by a few ulps in floating point, and the secondary
-    objective must decide between them. (``np.lexsort((-secondary, level, group))``, done as
-    two stable sorts, which is faster.)
+    tied (they get one *level*): states with equal values in exact arithmetic (e.g. the
+    least cost to go of two ground states of one block) differ by a few ulps in floating
+    point, and the secondary objective must decide between them. The answer is
+    ``np.lexsort((-secondary, level, group))``. ``hint``, a permutation close to it (the
+    previous step's order: the ranking changes little from one step to the next), only
+    makes the sort faster.
+
+    Done as: one sort by value, in any order among equal values (they share a level
+    whatever their order); one sort by (group, level), from ``hint`` when given (a stable
+    sort of nearly sorted keys is close to linear); and a lexicographic sort of only the
+    runs of equal (group, level), by secondary and index.
     """
-    by_value = np.argsort(-primary, kind="stable")
+    n = primary.size
+    group = np.asarray(group, dtype=np.int64)
+    by_value = np.argsort(-primary)
     ranked = primary[by_value]
-    step = np.empty(primary.size, dtype=bool)
-    step[0] = True
+    step = np.empty(n, dtype=bool)
+    step[:1] = True
     np.greater(ranked[:-1] - ranked[1:], tol, out=step[1:])
-    if step.all():  # no ties: the secondary objective has nothing to decide
-        if group.size and group[0] == group[-1] and np.all(group == group[0]):
-            return by_value
-        return by_value[np.argsort(group[by_value], kind="stable")]
-    level = np.empty(primary.size, dtype=np.int64)
+    level = np.empty(n, dtype=np.int64)
     level[by_value] = np.cumsum(step)
-    order = np.argsort(-secondary, kind="stable")
-    key = (group * (primary.size + 1) + level)[order]
-    return order[np.argsort(key, kind="stable")]
+    key = group * (n + 1) + level
+    if hint is None:
+        order = np.argsort(key)
+    else:
+        order = hint[np.argsort(key[hint], kind="stable")]
+    sorted_key = key[order]
+    same = sorted_key[1:] == sorted_key[:-1]
+    if same.any():  # each run of one (group, level) in order of secondary, then index
+        tied = np.zeros(n, dtype=bool)
+        tied[1:] = same
+        tied[:-1] |= same
+        at = np.flatnonzero(tied)
+        members = order[at]
+        order[at] = members[np.lexsort((members, -secondary[members], sorted_key[at]))]
+    return order
 
 
 def _first_of_group(sorted_group: np.ndarray) -> np.ndarray:
@@ -254,33 +277,41 @@ def greedy(problem: Problem, lam: float) -> Vertex:
     tol = TIE_RTOL * (1.0 + h * (np.abs(signal) @ np.abs(w_primary)).max())
     values = np.zeros((n_s, 2))  # columns: expected reward and cost to go
     actions = np.empty((h, n_s), dtype=np.int64)
-    rows = np.arange(n_s)
+    first_row = np.arange(n_s) * n_a
     columns = problem._sorted
+    every_column = columns.size == n_s and np.array_equal(columns, np.arange(n_s))
     boxes = problem._boxes
     fills: list | None = [None] * h if boxes is not None else None
     last_v, fill, filled = None, None, None
     for t in range(h - 1, -1, -1):
-        q = problem.fixed_part(values)  # (S·A, 2)
+        q = None if problem._base is None else problem.fixed_part(values)  # (S·A, 2)
         if boxes is not None:
-            v = values[columns]
+            v = values if every_column else values[columns]
             # Unchanged values (e.g. the zeros of terminal states) keep the order and the
             # fill's value.
             if last_v is None or not np.array_equal(v, last_v):
-                order = _best_first(v @ w_primary, v @ w_secondary, tol, problem._groups)
+                order = _best_first(_combine(v, w_primary), _combine(v, w_secondary), tol,
+                                    problem._groups, None if fill is None else fill.order)
                 if fill is None or not np.array_equal(order, fill.order):
                     fill = boxes.fill(order)
                 filled = fill.apply(v)
             last_v = v
-            q += filled
+            q = filled if q is None else q + filled
             fills[t] = fill
+        elif q is None:
+            q = np.zeros((n_s * n_a, 2))
         q = signal + q.reshape(n_s, n_a, 2)
-        reward_q, cost_q = q[..., 0], q[..., 1]
-        primary = w_primary[0] * reward_q + w_primary[1] * cost_q  # (S, A)
-        secondary = w_secondary[0] * reward_q + w_secondary[1] * cost_q
-        tied = primary >= primary.max(axis=1, keepdims=True) - tol
+        primary = _combine(q, w_primary)  # (S, A)
+        secondary = _combine(q, w_secondary)
+        # The best primary value per state, one action at a time: a reduction along a short
+        # last axis is several times slower.
+        best = primary[:, 0]
+        for a in range(1, n_a):
+            best = np.maximum(best, primary[:, a])
+        tied = primary >= (best - tol)[:, None]
         act = np.argmax(np.where(tied, secondary, -np.inf), axis=1)
         actions[t] = act
-        values = q[rows, act]
+        values = q.reshape(n_s * n_a, 2).take(first_row + act, axis=0)
     start = _start(problem, values, w_primary, w_secondary, tol)
     reward, cost = start @ values
     return Vertex(actions, start, float(reward), float(cost), float(lam), fills)
