@@ -35,6 +35,7 @@ from safe_shield.dp.induction import (
     TIE_RTOL,
     MixedModel,
     Problem,
+    _best_first,
     distributions,
     evaluate_plan,
     greedy,
@@ -430,6 +431,48 @@ def dp_case(seed: int):
     problem = Problem(reward, costs, model.horizon, lower=lower, upper=upper,
                       fill_group=group, remaining=remaining, **start)
     return problem, args, start, rng
+
+
+def best_first_by_hand(primary, secondary, tol, group):
+    """The fill order from its definition, one value at a time: walk the values in
+    decreasing order, start a new level wherever the gap to the previous value exceeds
+    ``tol``, then sort by (group, level, −secondary, index)."""
+    level = np.empty(primary.size, dtype=np.int64)
+    previous, current = None, 0
+    for i in sorted(range(primary.size), key=lambda i: -primary[i]):
+        if previous is not None and previous - primary[i] > tol:
+            current += 1
+        level[i], previous = current, primary[i]
+    return np.lexsort((np.arange(primary.size), -secondary, level, group))
+
+
+def test_best_first_is_the_lexicographic_order_whatever_the_hint():
+    """Exact ties, ties within the tolerance (chains of them), no ties and one value; the
+    hint (the previous step's order) only speeds the sort up."""
+    rng = np.random.default_rng(7)
+    tol = 1e-9
+    kinds = {"exact ties": 0, "near ties": 0, "no ties": 0}
+    for trial in range(300):
+        n = int(rng.integers(1, 60))
+        group = rng.integers(0, int(rng.integers(1, 6)), size=n)  # not contiguous
+        kind = list(kinds)[trial % 3]
+        if kind == "exact ties":
+            primary = np.round(rng.random(n), 1)
+        elif kind == "near ties":  # ties a few ulps apart and chains of steps below tol
+            primary = (np.round(rng.random(n), 1)
+                       + rng.integers(0, 3, size=n) * 0.4 * tol
+                       + rng.integers(-2, 3, size=n) * 1e-16)
+        else:
+            primary = rng.random(n)
+        secondary = np.round(rng.random(n), 1)  # equal secondaries leave it to the index
+        expected = best_first_by_hand(primary, secondary, tol, group)
+        kinds[kind] += int(np.unique(np.round(primary, 6)).size < n or kind == "no ties")
+        for hint in (None, expected, expected[::-1].copy(), rng.permutation(n)):
+            order = _best_first(primary, secondary, tol, group, hint)
+            np.testing.assert_array_equal(order, expected, err_msg=f"{trial} {kind}")
+    everything_tied = _best_first(np.zeros(5), np.zeros(5), tol, np.array([1, 0, 1, 0, 0]))
+    np.testing.assert_array_equal(everything_tied, [1, 3, 4, 0, 2])
+    assert all(kinds.values()), kinds
 
 
 @pytest.mark.parametrize("lam", [0.0, 0.6, np.inf])
