@@ -71,6 +71,11 @@ MAX_EXPLICIT = 16
 #: below it numpy's per-call overhead outweighs what the sparse fill saves.
 DENSE_BOXES = 1 << 14
 
+#: Free pairs' fill entries from which their fill is applied as one sparse matrix product
+#: (:meth:`SparseBoxes.free_rows`); below it scipy's per-call overhead (~20 µs) outweighs
+#: what the product saves over a weighted bincount.
+FREE_MATRIX = 1 << 14
+
 
 def block_sums(x: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
     """``Σ_{j: groups[j] = g} x[..., j]`` for every g: (..., n_groups), in O(x.size).
@@ -176,7 +181,7 @@ class _Flat:
     def terms(self, ranked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(pair, term): each entry's pair and weight · ranked[pos] (long runs summed), for
         ``ranked`` (n,) or (n, k)."""
-        pair, term = self.pair, _scaled(self.weight, ranked[self.pos])
+        pair, term = self.pair, _scaled(self.weight, ranked.take(self.pos, axis=0))
         if self.long_terms():
             pair = np.concatenate([pair, self.long_pair])
             term = np.concatenate([term, self.long_totals(ranked)])
@@ -213,7 +218,8 @@ class _Padded:
     def terms(self, ranked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(pair, term): each row's pair and Σ weight · ranked[pos], for ``ranked`` (n,) or
         (n, k)."""
-        return self.pair, np.einsum("rm,rm...->r...", self.weight, ranked[self.pos])
+        return self.pair, np.einsum("rm,rm...->r...", self.weight,
+                                    ranked.take(self.pos, axis=0))
 
     def spread(self, pair_weight: np.ndarray, n: int) -> np.ndarray:
         """(n,): Σ over entries of weight · pair_weight[pair] at each position."""
@@ -410,11 +416,11 @@ class SparseBoxes:
     def free_rows(self) -> sp.csr_matrix | None:
         """The free pairs' fill (its entries; long runs apart) as an (N, n) matrix over fill
         positions: it is the same in every order, so each row's sum is one sparse product
-        (built on first use; None when there is none)."""
+        (built on first use; None below :data:`FREE_MATRIX` entries)."""
         if "_free_rows" not in self.__dict__:
             free = self.free
             matrix = None
-            if free.pair.size:
+            if free.pair.size >= FREE_MATRIX:
                 matrix = sp.csr_matrix((free.weight, (self.pair_row[free.pair], free.pos)),
                                        shape=(self.n_rows, self.n_succ))
             object.__setattr__(self, "_free_rows", matrix)
@@ -683,18 +689,24 @@ class BoxFill:
         values = np.asarray(values, dtype=np.float64)
         b = self.boxes
         if b.dense_rows.size == b.n_rows:  # every row dense: two products
-            return b.dense_lower @ values + self.dense_extra @ values[self.order]
+            return b.dense_lower @ values + self.dense_extra @ values.take(self.order, axis=0)
         if values.ndim > 2:
             flat = self.apply(values.reshape(values.shape[0], -1))
             return flat.reshape((b.n_rows,) + values.shape[1:])
-        ranked = values[self.order]
+        # take, not values[...]: a gather of whole rows by fancy indexing is several times
+        # slower on (n, k) arrays.
+        ranked = values.take(self.order, axis=0)
         free = b.free_rows()
         if free is None:
             out = np.zeros((b.n_rows,) + values.shape[1:])
         else:
             out = np.asarray(free @ ranked, dtype=np.float64)
         pairs, terms = [], []
-        if b.free.long_terms():
+        if free is None:
+            pair, term = b.free.terms(ranked)
+            pairs.append(pair)
+            terms.append(term)
+        elif b.free.long_terms():
             pairs.append(b.free.long_pair)
             terms.append(b.free.long_totals(ranked))
         pair, term = self.runs.terms(ranked)
@@ -703,7 +715,7 @@ class BoxFill:
         for group, cols, mass in self.explicit:
             pairs.append(group.pair)
             terms.append(np.einsum("ek,ek...->e...", self._explicit_mass(group, mass),
-                                   values[cols]))
+                                   values.take(cols, axis=0)))
         _add_rows(out, b.pair_row[np.concatenate(pairs)], np.concatenate(terms))
         if b.has_rest_lower:  # rest_lower times the values of the pair's block
             sums = np.zeros((b.group_start.size - 1,) + values.shape[1:])

@@ -196,15 +196,20 @@ SEEDS = range(300)
 @pytest.fixture(params=["default", "sparse"])
 def any_size(request, monkeypatch):
     """Run a test as is, then with every box stored sparsely (the small ones are filled
-    densely by default, which would leave the sparse paths untested on small instances)."""
+    densely by default, which would leave the sparse paths untested on small instances)
+    and the free pairs' fill applied as a sparse matrix (a large model's path)."""
     if request.param == "sparse":
         monkeypatch.setattr(certify, "DENSE_BOXES", 0)
+        monkeypatch.setattr(certify, "FREE_MATRIX", 0)
 
 
-@pytest.fixture
-def sparse_only(monkeypatch):
-    """Store every box sparsely, however small."""
+@pytest.fixture(params=["free terms", "free matrix"])
+def sparse_only(request, monkeypatch):
+    """Store every box sparsely, however small; the free pairs' fill summed term by term
+    (small models), then as one sparse matrix product (large ones)."""
     monkeypatch.setattr(certify, "DENSE_BOXES", 0)
+    if request.param == "free matrix":
+        monkeypatch.setattr(certify, "FREE_MATRIX", 0)
 
 
 # ----------------------------------------------------------------------------- tests

@@ -210,8 +210,16 @@ def _weights(lam: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _combine(x: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """``x[..., 0] · weights[0] + x[..., 1] · weights[1]`` (faster than ``x @ weights``)."""
-    return weights[0] * x[..., 0] + weights[1] * x[..., 1]
+    """``x[..., 0] · weights[0] + x[..., 1] · weights[1]`` (faster than ``x @ weights``),
+    skipping the products by 0 and 1 of :func:`_weights` (which change no bit)."""
+    first, second = float(weights[0]), float(weights[1])
+    if first == 0.0:
+        return second * x[..., 1]
+    if second == 0.0:
+        return first * x[..., 0]
+    if first == 1.0:
+        return x[..., 0] + second * x[..., 1]
+    return first * x[..., 0] + second * x[..., 1]
 
 
 def _best_first(primary: np.ndarray, secondary: np.ndarray, tol: float,
@@ -286,7 +294,7 @@ def greedy(problem: Problem, lam: float) -> Vertex:
     for t in range(h - 1, -1, -1):
         q = None if problem._base is None else problem.fixed_part(values)  # (S·A, 2)
         if boxes is not None:
-            v = values if every_column else values[columns]
+            v = values if every_column else values.take(columns, axis=0)
             # Unchanged values (e.g. the zeros of terminal states) keep the order and the
             # fill's value.
             if last_v is None or not np.array_equal(v, last_v):
