@@ -192,6 +192,24 @@ def _share(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     return np.clip(np.where(positive, first / np.where(positive, total, 1.0), 0.0), 0.0, 1.0)
 
 
+def _at_actions(n_actions: int, hi_actions: np.ndarray, hi_weight: np.ndarray | float,
+                lo_actions: np.ndarray | None = None,
+                lo_weight: np.ndarray | None = None) -> np.ndarray:
+    """(H, S, A): ``hi_weight`` at each (t, s)'s action in ``hi_actions`` (H, S), plus
+    ``lo_weight`` at its action in ``lo_actions``; zero elsewhere.
+
+    Bit for bit ``lo_weight · onehot(lo) + hi_weight · onehot(hi)``, written into one array
+    instead of through four (H, S, A) temporaries (32 MB each at S = 10,000, H = 100).
+    """
+    out = np.zeros(hi_actions.shape + (n_actions,))
+    flat = out.reshape(-1)
+    first = np.arange(hi_actions.size) * n_actions
+    flat[first + hi_actions.ravel()] = np.broadcast_to(hi_weight, hi_actions.shape).ravel()
+    if lo_actions is not None:  # indices distinct within each assignment: += is exact
+        flat[first + lo_actions.ravel()] += np.ravel(lo_weight)
+    return out
+
+
 def _mix(problem: Problem, lo: Vertex | None, hi: Vertex, theta: float) -> _Mixture:
     """The Markov policy (and model) whose occupancy is θ·y_lo + (1 − θ)·y_hi.
 
@@ -201,18 +219,17 @@ def _mix(problem: Problem, lo: Vertex | None, hi: Vertex, theta: float) -> _Mixt
     one on the feasible side, a better guess than uniform for states the true model may
     reach. Where a pair is unreached any box member will do: ``hi``'s.
     """
-    eye = np.eye(problem.n_actions)
-    hi_onehot = eye[hi.actions]  # (H, S, A)
+    n_a = problem.n_actions
     d_hi = (1.0 - theta) * distributions(problem, hi)[:-1]  # (H, S)
     hi_model = MixedModel(problem, hi)
     model = hi_model if problem.chooses_model else None
     if lo is None or theta == 0.0:
-        return _Mixture(hi_onehot, model, hi_model, hi.start, d_hi[..., None] * hi_onehot)
-    lo_onehot = eye[lo.actions]
+        return _Mixture(_at_actions(n_a, hi.actions, 1.0), model, hi_model, hi.start,
+                        _at_actions(n_a, hi.actions, d_hi))
     d_lo = theta * distributions(problem, lo)[:-1]
     beta = _share(d_lo, d_hi)  # (H, S)
-    policy = beta[..., None] * lo_onehot + (1.0 - beta[..., None]) * hi_onehot
-    occupancy = d_lo[..., None] * lo_onehot + d_hi[..., None] * hi_onehot
+    policy = _at_actions(n_a, hi.actions, 1.0 - beta, lo.actions, beta)
+    occupancy = _at_actions(n_a, hi.actions, d_hi, lo.actions, d_lo)
     start = theta * lo.start + (1.0 - theta) * hi.start
     if model is not None and hi.fills is not None:
         # Only the pairs lo takes change: all lo's where hi takes another action, mixed by β
