@@ -716,7 +716,8 @@ class BoxFill:
             pairs.append(group.pair)
             terms.append(np.einsum("ek,ek...->e...", self._explicit_mass(group, mass),
                                    values.take(cols, axis=0)))
-        _add_rows(out, b.pair_row[np.concatenate(pairs)], np.concatenate(terms))
+        rows = np.concatenate(pairs)
+        _add_rows(out, rows if b.one_per_row else b.pair_row[rows], np.concatenate(terms))
         if b.has_rest_lower:  # rest_lower times the values of the pair's block
             sums = np.zeros((b.group_start.size - 1,) + values.shape[1:])
             _add_rows(sums, b.groups, values)
