@@ -211,7 +211,7 @@ def _weights(lam: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _combine(x: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """``x[..., 0] · weights[0] + x[..., 1] · weights[1]`` (faster than ``x @ weights``),
-    skipping the products by 0 and 1 of :func:`_weights` (which change no bit)."""
+    skipping the products by 0 and 1 of :func:`_weights` (which change no value)."""
     first, second = float(weights[0]), float(weights[1])
     if first == 0.0:
         return second * x[..., 1]
