@@ -25,7 +25,6 @@ what to do (docs/design.md §9).
 from __future__ import annotations
 
 import contextlib
-import glob
 import hashlib
 import os
 import pickle
@@ -99,13 +98,22 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
 def remove_stale_temporaries(paths: Iterable[str | os.PathLike]) -> list[Path]:
     """Delete the temporaries (``.<name>.*.tmp``) a killed :func:`atomic_open` of any of
     ``paths`` (or of its sidecar) left; return them. Only for files no live process writes."""
-    removed = []
+    # One listing per folder, not one glob per path: a reproduction's runs folder holds
+    # thousands of files, and a glob per file made this quadratic.
+    prefixes: dict[Path, list[str]] = {}
     for path in map(Path, paths):
-        if not path.parent.is_dir():
+        prefixes.setdefault(path.parent, []).append(f".{path.name}.")
+    removed = []
+    for folder, starts in prefixes.items():
+        if not folder.is_dir():
             continue
-        for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-            stale.unlink(missing_ok=True)
-            removed.append(stale)
+        with os.scandir(folder) as entries:
+            candidates = [e.name for e in entries if e.name.endswith(".tmp")]
+        for name in candidates:  # `.<name>.<anything>.tmp`
+            if any(name.startswith(start) and len(name) >= len(start) + 4 for start in starts):
+                stale = folder / name
+                stale.unlink(missing_ok=True)
+                removed.append(stale)
     return removed
 
 

@@ -358,6 +358,19 @@ def _killed_while_writing(targets: list[Path]) -> None:
     assert proc.returncode == -signal.SIGKILL
 
 
+def test_stale_temporaries_are_matched_by_name_and_sidecar_only(tmp_path: Path) -> None:
+    from safe_shield._io import remove_stale_temporaries
+
+    names = [".a.csv.x1.tmp", ".a.csv.sha256.x2.tmp", ".a.csvx.x3.tmp", ".b.csv.x4.tmp",
+             "a.csv.x5.tmp", ".a.csv.x6.tmpx"]
+    for name in names:
+        (tmp_path / name).write_text("partial")
+    removed = remove_stale_temporaries([tmp_path / "a.csv", tmp_path / "missing" / "c.csv"])
+    assert sorted(p.name for p in removed) == [".a.csv.sha256.x2.tmp", ".a.csv.x1.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(set(names) - {
+        ".a.csv.x1.tmp", ".a.csv.sha256.x2.tmp"})
+
+
 def test_stale_temporaries_of_a_killed_write_are_removed_by_the_next_run(
         tmp_path: Path) -> None:
     """Before: the .<name>.*.tmp files of a killed write stayed forever."""
