@@ -97,11 +97,21 @@ def block_sums(x: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
 
 def fill_order(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """The greedy fill order: successors by block, each block in decreasing ``values``, ties
-    by index (``np.lexsort((-values, groups))``, done as two stable sorts, which is faster)."""
+    by index (``np.lexsort((-values, groups))``, done as two stable sorts, which is faster;
+    pass ``groups`` as :func:`narrow_groups` gives them for the faster second sort)."""
     order = np.argsort(-values, kind="stable")
     if groups.size and groups.max() > 0:
         order = order[np.argsort(groups[order], kind="stable")]
     return order
+
+
+def narrow_groups(groups: np.ndarray) -> np.ndarray:
+    """``groups`` as int16 when they fit: numpy's stable sort of 16-bit integers is a radix
+    sort (12x faster than int64's at 10,000 successors; the same permutation)."""
+    groups = np.asarray(groups)
+    if groups.size and 0 <= groups.min() and groups.max() < np.iinfo(np.int16).max:
+        return groups.astype(np.int16)
+    return groups
 
 
 def _clip(x: np.ndarray, low: np.ndarray | float, high: np.ndarray | float) -> np.ndarray:
@@ -831,9 +841,10 @@ def robust_recursion(policy: np.ndarray, boxes: SparseBoxes, group: np.ndarray,
     h, n_s, n_a = policy.shape
     values = np.zeros((h + 1, n_s))
     fill: BoxFill | None = None
+    narrow = narrow_groups(group)
     for t in range(h - 1, -1, -1):
         v_next = values[t + 1]
-        order = fill_order(v_next, group)
+        order = fill_order(v_next, narrow)
         if fill is None or not np.array_equal(order, fill.order):
             fill = boxes.fill(order)
         q = costs + fill.apply(v_next).reshape(n_s, n_a)
