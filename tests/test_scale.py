@@ -28,6 +28,7 @@ from safe_shield.certify import (
     SparseBoxes,
     block_sums,
     fill_order,
+    narrow_groups,
     robust_cost,
 )
 from safe_shield.config import ConfidenceConfig
@@ -544,3 +545,15 @@ def test_within_abstraction_is_the_set_the_constructor_builds_and_is_reused():
         other = AbstractSafetyModel(model.phi, model.transitions, model.costs, model.initial,
                                     model.horizon, cost_bound=model.cost_bound)
         assert cs.within_abstraction(other) is not tight
+
+
+def test_fill_order_is_the_lexicographic_order_with_narrowed_groups():
+    rng = np.random.default_rng(7)
+    for n, n_groups in ((1, 1), (50, 3), (2000, 40), (300, 40000)):
+        values = np.round(rng.random(n), 1)  # many ties, broken by index
+        groups = rng.integers(0, n_groups, n)
+        expected = np.lexsort((np.arange(n), -values, groups))
+        narrowed = narrow_groups(groups)
+        assert narrowed.dtype == (np.int16 if n_groups < 2**15 else groups.dtype)
+        np.testing.assert_array_equal(fill_order(values, narrowed), expected)
+        np.testing.assert_array_equal(fill_order(values, groups), expected)
