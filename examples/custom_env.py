@@ -23,11 +23,13 @@ identity abstraction.
     python examples/custom_env.py --env cliff --episodes 200 --horizon 50
     python examples/custom_env.py --env lake --agent AbsOptCMDP-ground --horizon 10
 
-``--agent`` takes any name of :func:`safe_shield.agents.make_agent`; those plan LP4 over the
-full confidence set at every re-plan (measured: about 0.2 s per plan on FrozenLake at
-H = 10, 2.4 s at H = 30, 14 s on CliffWalking at H = 40), so keep the horizon short with
-them. The default provider is a random tabular one; the shield itself stays cheap (one LP1
-for π_A when it is built, about 1 s on CliffWalking at H = 40, then a few ms per reset).
+``--agent`` takes any name of :func:`safe_shield.agents.make_agent`. The ``-tight`` ones plan
+by dynamic programming; the others solve the paper's LP4 at every re-plan, an LP that grows
+with H·S·A·S where φ merges states (FrozenLake), and its small relaxation where φ is the
+identity (CliffWalking; docs/design.md §2.7). Measured, 100 episodes with the shield:
+AlwaysSafe-abstract on CliffWalking at H = 40 in 2.0 s, AlwaysSafe-alpha-tight in 1.0 s,
+AbsOptCMDP-ground on FrozenLake at H = 10 in 6.9 s, so keep the horizon short with the
+untightened agents on FrozenLake. The default provider is a random tabular one.
 """
 
 from __future__ import annotations
