@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from .abstraction import AbstractSafetyModel
     from .certify import SparseBoxes
 
-__all__ = ["ConfidenceSet", "TransitionCounts"]
+__all__ = ["ConfidenceSet", "TransitionCounts", "count_entries"]
 
 
 def _readonly(arr: np.ndarray) -> np.ndarray:
@@ -414,7 +414,7 @@ class TransitionCounts:
         self._entries: dict[int, int] = {}
         self._matrix: sp.csr_matrix | None = None
         if counts is not None:
-            rows, cols, values = _as_count_entries(counts, n_s, n_a)
+            rows, cols, values = count_entries(counts, n_s, n_a)
             keys = (rows * n_s + cols).tolist()
             self._entries = dict(zip(keys, values.tolist(), strict=True))
         self.reward_sum = (np.zeros((n_s, n_a)) if reward_sum is None
@@ -502,6 +502,7 @@ class TransitionCounts:
     def end_episode(self) -> None:
         """Count one finished episode."""
         self.episodes += 1
+
     def confidence_set(
         self,
         config: ConfidenceConfig = DEFAULT_CONFIDENCE,
@@ -696,8 +697,8 @@ def _entries_matrix(rows: object, cols: object, values: object, n_s: int,
     return sp.csr_matrix((arrays[2], (arrays[0], arrays[1])), shape=(n_s * n_a, n_s))
 
 
-def _as_count_entries(value: object, n_s: int,
-                      n_a: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def count_entries(value: object, n_s: int,
+                  n_a: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``value`` ((S, A, S) array or (S·A, S) sparse matrix) as its nonzero (row, col,
     count) entries, each count a non-negative integer, or raise naming the entry."""
     if sp.issparse(value):

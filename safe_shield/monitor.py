@@ -73,6 +73,7 @@ import scipy.sparse as sp
 from scipy.special import gammaln
 
 from .abstraction import AbstractSafetyModel
+from .confidence import count_entries
 from .errors import InvalidModelError
 
 __all__ = [
@@ -274,25 +275,11 @@ class MismatchMonitor:
 
     def _sparse_block_counts(self, counts: sp.spmatrix) -> np.ndarray:
         """:meth:`block_counts` of an (S·A, S) sparse matrix, in its stored entries."""
-        n_s, n_a = self.model.n_states, self.model.n_actions
-        if counts.shape != (n_s * n_a, n_s):
-            raise InvalidModelError(f"sparse `counts` must have shape (S·A, S) = "
-                                    f"{(n_s * n_a, n_s)}, got {counts.shape}")
-        coo = sp.coo_matrix(counts)
-        data = np.asarray(coo.data)
-        if data.dtype == bool or not (np.issubdtype(data.dtype, np.integer)
-                                      or np.issubdtype(data.dtype, np.floating)):
-            raise InvalidModelError(f"`counts` must hold integer counts, got dtype {data.dtype}")
-        bad = (data < 0) | ~np.isfinite(data) | (data != np.round(data))
-        if bad.any():
-            i = int(np.argmax(bad))
-            s, a = divmod(int(coo.row[i]), n_a)
-            raise InvalidModelError(f"`counts`[{s}, {a}, {int(coo.col[i])}] is not a whole "
-                                    f"count >= 0: {data[i].item()!r}")
+        n_a = self.model.n_actions
+        rows, cols, values = count_entries(counts, self.model.n_states, n_a)
         phi = self.model.phi
         out = np.zeros((self.model.n_abstract, n_a, self.model.n_abstract), dtype=np.int64)
-        np.add.at(out, (phi[coo.row // n_a], coo.row % n_a, phi[coo.col]),
-                  data.astype(np.int64))
+        np.add.at(out, (phi[rows // n_a], rows % n_a, phi[cols]), values)
         return out
 
     def check(self, counts: np.ndarray | sp.spmatrix) -> list[ModelMismatch]:

@@ -51,17 +51,11 @@ TIE_RTOL = 1e-12
 DENSE_LIMIT = 1 << 16
 
 
-def _matrix(dense: np.ndarray) -> np.ndarray | sp.csr_matrix:
-    """``dense`` (m, n) as itself when small, else as a CSR matrix."""
-    if dense.size <= DENSE_LIMIT:
-        return np.ascontiguousarray(dense, dtype=np.float64)
-    return sp.csr_matrix(dense)
-
-
-def _sparse(matrix: sp.spmatrix) -> np.ndarray | sp.csr_matrix:
-    """A sparse (m, n) matrix as CSR, or as a dense array when small."""
+def _matrix(matrix: np.ndarray | sp.spmatrix) -> np.ndarray | sp.csr_matrix:
+    """An (m, n) matrix, dense or scipy sparse, as a dense array when small, else as CSR."""
     if matrix.shape[0] * matrix.shape[1] <= DENSE_LIMIT:
-        return np.asarray(matrix.toarray(), dtype=np.float64)
+        dense = matrix.toarray() if sp.issparse(matrix) else matrix
+        return np.ascontiguousarray(dense, dtype=np.float64)
     return sp.csr_matrix(matrix, dtype=np.float64)
 
 
@@ -108,15 +102,12 @@ class Problem:
         set_ = object.__setattr__
         base = None
         if self.transitions is not None:
-            if sp.issparse(self.transitions):
-                base = _sparse(self.transitions)
-            else:
-                base = _matrix(np.asarray(self.transitions, dtype=np.float64).reshape(n_rows,
-                                                                                      n_s))
+            base = _matrix(self.transitions if sp.issparse(self.transitions)
+                           else np.asarray(self.transitions).reshape(n_rows, n_s))
             columns = np.zeros(0, dtype=np.int64)
         elif self.table is not None:
             fixed, columns, boxes = self.table.split()
-            base = None if fixed is None else _sparse(fixed)
+            base = None if fixed is None else _matrix(fixed)
             set_(self, "_boxes", boxes)
             set_(self, "_groups", self.table.groups[columns])
         else:

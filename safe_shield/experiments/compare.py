@@ -62,7 +62,7 @@ from ..errors import DamagedFileError, DamagedFilesError
 from ..evaluation import EvaluationCache
 from ..integrations.sb3_training import SB3_AGENT_NAMES, run_sb3
 from ..planning import solve
-from ..shield.decision import mixture_components
+from ..shield.decision import evaluate_mixture, mixture_components
 from .builders import FALLBACKS, GrantedFacts, ModelCost, log_if_slow, make_learner, make_shield
 from .executors import ProgressHook, run_jobs
 from .report import CompareRun, plot_compare, write_compare
@@ -315,8 +315,8 @@ class _Evaluator(EvaluationCache):
                 fallback: np.ndarray | None) -> tuple[float, float]:
         """The episode's exact (cost, value): of the mixture λ·π + (1 − λ)·π_A when its plan
         was mixed (0 < λ < 1), else of the executed policy."""
-        parts = [(w, self(p)) for w, p in mixture_components(policy, weight, proposal, fallback)]
-        return sum(w * c for w, (c, _) in parts), sum(w * v for w, (_, v) in parts)
+        return evaluate_mixture(self.cmdp, mixture_components(policy, weight, proposal,
+                                                              fallback), exact=self)
 
 
 class _Played(NamedTuple):

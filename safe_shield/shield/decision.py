@@ -24,13 +24,14 @@ bounds. The reported ``worst_case_cost`` of a mixed episode is W (the proposal's
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..certify import Certificate
 from ..cmdp import TabularCMDP
-from ..evaluation import evaluate
+from ..evaluation import EvaluationCache
 from .report import EpisodeMode
 
 __all__ = ["EpisodePlan", "decide", "evaluate_mixture", "mixture_components"]
@@ -80,15 +81,19 @@ def mixture_components(policy: np.ndarray, weight: float, proposal: np.ndarray |
     return ((1.0, policy),)
 
 
-def evaluate_mixture(cmdp: TabularCMDP,
-                     components: tuple[tuple[float, np.ndarray], ...]) -> tuple[float, float]:
+def evaluate_mixture(cmdp: TabularCMDP, components: tuple[tuple[float, np.ndarray], ...], *,
+                     exact: Callable[[np.ndarray], tuple[float, float]] | None = None
+                     ) -> tuple[float, float]:
     """The exact (expected cost, expected return) on ``cmdp`` of "policy i with probability
-    w_i", drawn before the episode: expectations from the start mix linearly in the w_i."""
+    w_i", drawn before the episode: expectations from the start mix linearly in the w_i.
+    ``exact(policy)`` gives one policy's (cost, return) (default: :func:`evaluate` on
+    ``cmdp``; an :class:`~safe_shield.evaluation.EvaluationCache` of it reuses evaluations)."""
+    exact = exact or EvaluationCache(cmdp)
     cost = value = 0.0
     for weight, policy in components:
-        exact = evaluate(cmdp, policy)
-        cost += weight * float(exact.cost)
-        value += weight * float(exact.value)
+        c, v = exact(policy)
+        cost += weight * c
+        value += weight * v
     return cost, value
 
 
