@@ -86,7 +86,8 @@ def check_distributions(name: str, arr: np.ndarray, *,
     """Raise unless every row along the last axis is a probability distribution; return the
     row sums (for :func:`normalised`)."""
     check_nonnegative(name, arr, error=error)
-    sums = arr.sum(axis=-1)
+    with np.errstate(over="ignore"):  # huge finite entries sum to inf: refused just below
+        sums = arr.sum(axis=-1)
     bad = np.abs(sums - 1.0) > PROBABILITY_ATOL
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
