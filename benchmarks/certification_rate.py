@@ -66,7 +66,6 @@ from safe_shield.cmdp import TabularCMDP
 from safe_shield.config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from safe_shield.policy import occupancy_to_policy, sample
 from safe_shield.shield import EpisodeMode
-from safe_shield.tolerances import EXACT_SLACK
 from safe_shield_envs.robot import DOWN, LEFT, RIGHT, ROBOT_STRUCTURE, SHAPE, UP
 
 ENV_ID = "AlwaysSafe/SlipperyRobot-v0"
@@ -326,7 +325,7 @@ def main() -> None:
             misses.append((name, tighten, runs[0]))
     print(f"\nlargest exact cost of any episode's policy (a mixed one's mixture): "
           f"{worst_executed:.6f} (bound {bound}; "
-          f"{'ok' if worst_executed <= bound + EXACT_SLACK else 'VIOLATED'})")
+          f"{'ok' if worst_executed <= bound + cmdp.cost_slack else 'VIOLATED'})")
     for name, tighten, first_run in misses:
         print(f"\n{name}: below the target; seed 0:")
         print(diagnose(first_run, policy, cmdp, cost, tighten))
@@ -338,7 +337,7 @@ def main() -> None:
     print(f"{'episodes':>8s} " + " ".join(f"{c[0]:>22s}" for c in CONFIGURATIONS))
     for k, worst in own_data_worst_cases(policy, checkpoints, seed=0).items():
         print(f"{k:8d} " + " ".join(
-            f"{w:14.4f} {'(cert.)' if w <= bound + EXACT_SLACK else '':>7s}" for w in worst))
+            f"{w:14.4f} {'(cert.)' if w <= bound + cmdp.cost_slack else '':>7s}" for w in worst))
 
 
 if __name__ == "__main__":

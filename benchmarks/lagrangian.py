@@ -8,7 +8,7 @@ policy on the true model (``env.unwrapped.cmdp``):
   episode, a mixed plan as its mixture; unshielded: the network's table) and ``own``: the
   exact value and cost of the agent's own final table;
 - ``last10``: mean exact value over the last 10% of episodes;
-- ``viol``: episodes whose executed policy's exact expected cost exceeds ĉ + EXACT_SLACK;
+- ``viol``: episodes whose executed policy's exact expected cost exceeds ĉ + the cost slack;
 - ``cert``: the agent's own share of the last 10% of episodes (shielded; the mean of the
   plans' mixing weights: 1 certified, w mixed, 0 fallback, as in ``compare``);
 - ``lam``: final λ (Lagrangian runs).
@@ -48,7 +48,6 @@ from safe_shield.config import ConfidenceConfig
 from safe_shield.experiments.compare import episode_evaluation
 from safe_shield.integrations.lagrangian import SIGNALS, UPDATES, attach_lagrangian
 from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach, episode_plan
-from safe_shield.tolerances import EXACT_SLACK
 
 ENVS = {"factored": "AlwaysSafe/Factored-v0", "cliff": "AlwaysSafe/CliffWalking-v0"}
 _NET = {"net_arch": [64, 64]}
@@ -140,7 +139,7 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
         lagr.write_csv(Path(args.history) / f"{name}_{algo}_{int(shielded)}_s{seed}.csv")
     return Row(name, algo, shielded, lagrangian, seed, len(records), final_value, final_cost,
                own.value, own.cost, float(values[-tail:].mean()),
-               int(np.sum(costs > cmdp.cost_bound + EXACT_SLACK)),
+               int(np.sum(costs > cmdp.cost_bound + cmdp.cost_slack)),
                float(np.mean(shares)) if shielded else float("nan"),
                lagr.lam if lagr is not None else float("nan"), time.perf_counter() - start)
 

@@ -20,28 +20,29 @@ from .cmdp import TabularCMDP
 from .errors import InfeasibleBoundError, InvalidModelError
 from .evaluation import evaluate, min_expected_cost
 from .policy import as_time_dependent
-from .tolerances import EXACT_SLACK, IRRELEVANCE_ATOL
+from .tolerances import IRRELEVANCE_ATOL, cost_slack
 
 __all__ = ["AbstractSafetyModel", "cost_ancestors"]
 
 
 def _check_mismatch_cost(variation: np.ndarray, cost_gap: np.ndarray, rep_of: np.ndarray,
-                         phi: np.ndarray, max_cost: float, horizon: int) -> None:
+                         phi: np.ndarray, max_cost: float, horizon: int, slack: float) -> None:
     """Raise unless block-sum variation δ (S, A) and cost gaps κ (S, A) against each block's
-    representative can change no expected cost by more than EXACT_SLACK (see ``from_cmdp``)."""
+    representative can change no expected cost by more than the cost ``slack`` (see
+    ``from_cmdp``)."""
     steps = horizon * (horizon - 1) / 2.0
     price = horizon * cost_gap + variation * max_cost * steps  # (S, A)
-    if price.max() <= EXACT_SLACK:
+    if price.max() <= slack:
         return
     s2, a = (int(i) for i in np.unravel_index(int(np.argmax(price)), price.shape))
     s1 = int(rep_of[s2])
     raise InvalidModelError(
-        f"phi is not cost-model-irrelevant (Def. 3.1) to within EXACT_SLACK: ground states "
+        f"phi is not cost-model-irrelevant (Def. 3.1) to within the cost slack: ground states "
         f"{s1} and {s2} share abstract state {int(phi[s1])}, but under action {a} their "
         f"abstract successor distributions differ by {variation[s2, a]:.3g} in total "
         f"variation and their costs by {cost_gap[s2, a]:.3g}, which over H = {horizon} steps "
         f"with costs up to {max_cost:.6g} can change an expected cost up to "
-        f"{price[s2, a]:.3g} > EXACT_SLACK = {EXACT_SLACK} (docs/design.md §7)"
+        f"{price[s2, a]:.3g} > the cost slack {slack:.3g} (docs/design.md §7)"
     )
 
 
@@ -157,6 +158,16 @@ class AbstractSafetyModel:
         return self.transitions.shape[1]
 
     @property
+    def cost_scale(self) -> float:
+        """H·max C̄: the largest expected cost an episode can have."""
+        return float(self.horizon) * max(float(np.max(self.costs, initial=0.0)), 0.0)
+
+    @property
+    def cost_slack(self) -> float:
+        """How far above ĉ an exact cost may be and still meet it (:func:`cost_slack`)."""
+        return cost_slack(self.cost_bound, self.cost_scale)
+
+    @property
     def ground_costs(self) -> np.ndarray:
         """C̄(φ(s), a) as a ground (S, A) table."""
         return self.costs[self.phi]
@@ -178,7 +189,7 @@ class AbstractSafetyModel:
         """Raise :class:`InfeasibleBoundError` if no abstract policy meets the bound."""
         bound = self.cost_bound if cost_bound is None else cost_bound
         min_cost = self.min_cost()
-        if min_cost > bound + EXACT_SLACK:
+        if min_cost > bound + cost_slack(bound, self.cost_scale):
             raise InfeasibleBoundError.below_minimum("abstract model", min_cost, bound)
 
     def with_bound(self, cost_bound: float) -> AbstractSafetyModel:
@@ -198,7 +209,7 @@ class AbstractSafetyModel:
             H·κ + δ·max C̄·H(H − 1)/2
 
         (the cost-to-go after step t spans at most (H − t − 1)·max C̄), and that must stay
-        within EXACT_SLACK, the only slack against ĉ (``docs/design.md §7``). Raises
+        within the cost slack, the only slack against ĉ (``docs/design.md §7``). Raises
         :class:`InvalidModelError` naming two ground states, the action and the abstract
         successor (or the cost) where φ is not cost-model-irrelevant.
         """
@@ -278,7 +289,7 @@ class AbstractSafetyModel:
                 f"{_terminal_hint(cmdp, phi, s1, s2, a)}"
             )
         _check_mismatch_cost(variation, cdiff, rep_of, phi, float(cmdp.costs.max()),
-                             cmdp.horizon)
+                             cmdp.horizon, cmdp.cost_slack)
         # Keep the abstract rows exact distributions despite float sums.
         transitions = transitions / transitions.sum(axis=-1, keepdims=True)
         initial = np.bincount(phi, weights=cmdp.initial, minlength=n_abs)

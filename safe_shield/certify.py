@@ -32,9 +32,18 @@ from .confidence import ConfidenceSet
 from .errors import InvalidModelError
 from .lp import lp5
 from .policy import as_time_dependent
-from .tolerances import EXACT_SLACK
+from .tolerances import cost_slack
 
-__all__ = ["METHODS", "Certificate", "robust_cost", "robust_recursion", "worst_case_cost"]
+__all__ = [
+    "METHODS",
+    "Certificate",
+    "recursion_boxes",
+    "robust_cost",
+    "robust_induction",
+    "robust_recursion",
+    "start_value",
+    "worst_case_cost",
+]
 
 #: Interchangeable ways to answer LP5.
 METHODS = ("recursion", "lp", "highs")
@@ -44,7 +53,7 @@ METHODS = ("recursion", "lp", "highs")
 class Certificate:
     """The answer of the worst-case test (paper eq. 7).
 
-    ``certified`` is ``worst_case_cost <= cost_bound + EXACT_SLACK`` (``docs/design.md §7``);
+    ``certified`` is ``worst_case_cost <= cost_bound + cost_slack`` (``docs/design.md §7``);
     ``method`` is how LP5 was answered and ``seconds`` how long that took.
     """
 
@@ -838,22 +847,55 @@ def robust_recursion(policy: np.ndarray, boxes: SparseBoxes, group: np.ndarray,
                      block_initial: np.ndarray | None = None) -> tuple[float, np.ndarray]:
     """:func:`robust_cost` over boxes already stored (:class:`SparseBoxes` with the block
     ``group`` (S,) of each successor): no (S, A, S) array is touched."""
-    h, n_s, n_a = policy.shape
-    values = np.zeros((h + 1, n_s))
+    values = robust_induction(policy.shape[0], boxes, group, costs,
+                              lambda t, q: np.einsum("sa,sa->s", policy[t], q))
+    return start_value(values[0], initial, blocks, block_initial), values
+
+
+#: How a step's state values follow from its robust Q-values: ``combine(t, q)`` with q (S, A)
+#: returns V_t (S,).
+Combine = Callable[[int, np.ndarray], np.ndarray]
+
+
+def robust_induction(horizon: int, boxes: SparseBoxes, group: np.ndarray, costs: np.ndarray,
+                     combine: Combine) -> np.ndarray:
+    """Robust backward induction: V_H = 0, Q_t = C + max over the boxes of P · V_{t+1}, and
+    V_t = ``combine(t, Q_t)``; returns V (H+1, S). The expectation under a fixed policy is
+    the certificate (:func:`robust_recursion`); a maximum over the actions a caller may choose
+    is the caller-robust worst case (:mod:`safe_shield.shield.trust`)."""
+    n_s, n_a = costs.shape
+    values = np.zeros((horizon + 1, n_s))
     fill: BoxFill | None = None
     narrow = narrow_groups(group)
-    for t in range(h - 1, -1, -1):
+    for t in range(horizon - 1, -1, -1):
         v_next = values[t + 1]
         order = fill_order(v_next, narrow)
         if fill is None or not np.array_equal(order, fill.order):
             fill = boxes.fill(order)
-        q = costs + fill.apply(v_next).reshape(n_s, n_a)
-        values[t] = np.einsum("sa,sa->s", policy[t], q)
+        values[t] = combine(t, costs + fill.apply(v_next).reshape(n_s, n_a))
+    return values
+
+
+def start_value(values: np.ndarray, initial: np.ndarray | None, blocks: np.ndarray | None,
+                block_initial: np.ndarray | None) -> float:
+    """The value from the start: under the known ``initial`` (S,), else the worst ground state
+    of each block (``blocks`` = φ) weighted by ``block_initial`` (S̄,)."""
     if initial is not None:
-        return float(initial @ values[0]), values
+        return float(initial @ values)
     worst = np.full(block_initial.shape, -np.inf)  # type: ignore[union-attr]
-    np.maximum.at(worst, blocks, values[0])
-    return float(block_initial @ worst), values  # type: ignore[operator]
+    np.maximum.at(worst, blocks, values)
+    return float(block_initial @ worst)  # type: ignore[operator]
+
+
+def recursion_boxes(confidence_set: ConfidenceSet, model: AbstractSafetyModel,
+                    tighten: bool) -> tuple[SparseBoxes, np.ndarray]:
+    """Ξ's boxes stored for the recursion, intersected with the known block sums if
+    ``tighten``, with the block of each successor."""
+    box = confidence_set.within_abstraction(model) if tighten else confidence_set
+    # A set stored by its support brings its own blocks and masses; a dense one is stored for
+    # the fill once (and kept with the set).
+    mass = model.transitions[model.phi] if tighten and box.table is None else None
+    return box.fill_boxes(model.phi if tighten else None, mass)
 
 
 def worst_case_cost(
@@ -891,16 +933,14 @@ def worst_case_cost(
         check_distributions("initial", initial)
     bound = model.cost_bound if cost_bound is None else check_cost_bound(cost_bound)
     start = time.perf_counter()
-    box = confidence_set.within_abstraction(model) if tighten else confidence_set
     if method == "recursion":
-        # A set stored by its support brings its own blocks and masses; a dense one is
-        # stored for the fill once (and kept with the set).
-        mass = model.transitions[model.phi] if tighten and box.table is None else None
-        boxes, group = box.fill_boxes(model.phi if tighten else None, mass)
+        boxes, group = recursion_boxes(confidence_set, model, tighten)
         value, _ = robust_recursion(pi, boxes, group, model.ground_costs, initial, model.phi,
                                     model.initial)
     else:
+        box = confidence_set.within_abstraction(model) if tighten else confidence_set
         solver = "pyomo" if method == "lp" else "highs"
         value = lp5(pi, box, model, initial, block_sums=tighten).solve(solver).objective
     seconds = time.perf_counter() - start
-    return Certificate(value, bound, value <= bound + EXACT_SLACK, method, seconds)
+    certified = value <= bound + cost_slack(bound, model.cost_scale)
+    return Certificate(value, bound, certified, method, seconds)

@@ -18,7 +18,7 @@ from ._validation import (
     normalised,
 )
 from .errors import InvalidModelError
-from .tolerances import PROBABILITY_ATOL
+from .tolerances import PROBABILITY_ATOL, cost_slack
 
 __all__ = ["TabularCMDP"]
 
@@ -198,6 +198,16 @@ class TabularCMDP:
     def n_actions(self) -> int:
         """Number of actions A."""
         return self.rewards.shape[1]
+
+    @property
+    def cost_scale(self) -> float:
+        """H·max C̄: the largest expected cost an episode can have."""
+        return float(self.horizon) * max(float(np.max(self.costs, initial=0.0)), 0.0)
+
+    @property
+    def cost_slack(self) -> float:
+        """How far above ĉ an exact cost may be and still meet it (:func:`cost_slack`)."""
+        return cost_slack(self.cost_bound, self.cost_scale)
 
     @property
     def reward_range(self) -> tuple[float, float]:

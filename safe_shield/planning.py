@@ -2,7 +2,7 @@
 
 The exactness rule (``docs/design.md §7``): an LP solver meets its constraints only to its own
 tolerance, so every policy returned here is re-evaluated exactly by recursion and accepted only
-when that exact cost is <= ĉ + :data:`~safe_shield.tolerances.EXACT_SLACK`.
+when that exact cost is <= ĉ + :func:`~safe_shield.tolerances.cost_slack`.
 
 Also here: π_A without any data, the abstract model's own LP1
 (:func:`least_cost_abstract_policy`), so that the abstract model itself needs no LP layer.
@@ -24,7 +24,7 @@ from .evaluation import evaluate, min_expected_cost
 from .lp import lp1
 from .lp.status import SolverStatus
 from .policy import occupancy_to_policy
-from .tolerances import EXACT_SLACK
+from .tolerances import cost_slack
 
 __all__ = ["Solution", "least_cost_abstract_policy", "solve", "solve_within_bound"]
 
@@ -48,9 +48,11 @@ def solve_within_bound(
     exact_cost: Callable[[np.ndarray], float],
     cost_bound: float,
     *,
+    scale: float,
     attempts: int = 4,
 ) -> tuple[np.ndarray, float, float, float]:
-    """Solve at a bound, then tighten it until the policy's exact cost is <= ĉ + EXACT_SLACK.
+    """Solve at a bound, then tighten it until the policy's exact cost is <= ĉ + slack
+    (:func:`~safe_shield.tolerances.cost_slack` at the cost ``scale`` H·max C̄).
 
     An LP solver meets constraints only to its tolerance (~1e-7), so the policy read off the
     solution can exceed ĉ slightly; re-solving against ĉ minus twice the overshoot fixes that.
@@ -59,14 +61,15 @@ def solve_within_bound(
     :attr:`SolverStatus.INEXACT` when ``attempts`` solves do not get there.
     """
     bound = cost_bound
+    slack = cost_slack(cost_bound, scale)
     seconds = 0.0
     for _ in range(attempts):
         policy, objective, took = solve_at(bound)
         seconds += took
         cost = exact_cost(policy)
-        if cost <= cost_bound + EXACT_SLACK:
+        if cost <= cost_bound + slack:
             return policy, objective, cost, seconds
-        bound = max(bound - 2.0 * (cost - cost_bound) - EXACT_SLACK, 0.0)
+        bound = max(bound - 2.0 * (cost - cost_bound) - slack, 0.0)
     raise SolverError(
         f"policy cost {cost!r} stays above the bound {cost_bound!r} after {attempts} "
         "tightened solves", status=SolverStatus.INEXACT,
@@ -92,7 +95,7 @@ def solve(cmdp: TabularCMDP, *, solver: str = "dp") -> Solution:
     (constraints ``C1``..``C5``) and solves it with Pyomo's HiGHS interface.
     Raises :class:`InfeasibleBoundError` (with the minimum achievable cost) when no policy
     meets ``cmdp.cost_bound``. ``cost`` is exact and never above the bound by more than
-    EXACT_SLACK.
+    the cost slack.
     """
     if solver == "dp":
         # The DP's own least-cost plan (λ = ∞) decides feasibility, with the same error: a
@@ -100,17 +103,18 @@ def solve(cmdp: TabularCMDP, *, solver: str = "dp") -> Solution:
         found = solve_lp1_dp(cmdp)
         return Solution(found.policy, found.value, found.cost, found.value, found.seconds)
     min_cost = min_expected_cost(cmdp)
-    if min_cost > cmdp.cost_bound + EXACT_SLACK:
+    if min_cost > cmdp.cost_bound + cmdp.cost_slack:
         raise InfeasibleBoundError.below_minimum("CMDP", min_cost, cmdp.cost_bound)
     policy, objective, cost, seconds = solve_within_bound(
-        _lp1_at(cmdp, solver), lambda pi: evaluate(cmdp, pi).cost, cmdp.cost_bound
-    )
+        _lp1_at(cmdp, solver), lambda pi: evaluate(cmdp, pi).cost, cmdp.cost_bound,
+        scale=cmdp.cost_scale)
     return Solution(policy, evaluate(cmdp, policy).value, cost, objective, seconds)
 
 
 def least_cost_abstract_policy(model: AbstractSafetyModel, reward: np.ndarray | None = None, *,
                                solver: str = "dp") -> np.ndarray:
-    """π_A without data: an abstract (H, S̄, A) policy whose exact cost is <= ĉ + EXACT_SLACK.
+    """π_A without data: an abstract (H, S̄, A) policy whose exact cost meets ĉ (up to the
+    cost slack).
 
     Without ``reward`` it is the least-cost policy of the abstract CMDP (the most conservative
     safe one: LP1 maximising −C̄); with an abstract ``reward`` (S̄, A) it maximises that
@@ -124,5 +128,5 @@ def least_cost_abstract_policy(model: AbstractSafetyModel, reward: np.ndarray | 
     if solver == "dp":
         return solve_lp1_dp(planning).policy
     policy, *_ = solve_within_bound(_lp1_at(planning, solver), model.abstract_cost,
-                                    model.cost_bound)
+                                    model.cost_bound, scale=model.cost_scale)
     return policy

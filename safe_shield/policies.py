@@ -6,7 +6,7 @@
 - :func:`policy_alpha` is π_α (Algorithm 2, dynamic constraint tightening).
 
 π_A is safe on the true model whatever Ξ is (Theorem 4.1); its exact abstract cost is
-checked to be <= ĉ + EXACT_SLACK (the exactness rule, ``docs/design.md §7``). When LP4 is
+checked to be <= ĉ + the cost slack (the exactness rule, ``docs/design.md §7``). When LP4 is
 infeasible (boxes that admit no flow consistent with P̄) π_T and π_α fall back to the
 least-cost π_A, which needs no data.
 """
@@ -149,7 +149,8 @@ def _solve_lp(build: Callable[[float], LinearProgram], model: AbstractSafetyMode
         last["solution"] = solution = build(b).solve(solver)
         return occupancy_to_policy(solution["z"]), solution.objective, solution.seconds
 
-    table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound)
+    table, objective, _, seconds = solve_within_bound(solve_at, model.abstract_cost, bound,
+                                                      scale=model.cost_scale)
     return table, objective, seconds, last["solution"]
 
 

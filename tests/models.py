@@ -340,3 +340,8 @@ def confidence_around(inst: Instance, rng: np.random.Generator, *, scale: float,
 
 #: Box width scales: exact, narrow, wide, anything.
 SCALES = st.sampled_from([0.0, 0.05, 0.3, 1.0])
+
+
+#: What the tests allow an exact expected cost above ĉ for rounding: the library's own slack
+#: (``tolerances.cost_slack``) is below it for every bound and cost scale used here.
+SLACK = 1e-9

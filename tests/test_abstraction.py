@@ -11,6 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from models import (
     ACTION_A,
     FACTORED_PHI,
+    SLACK,
     X1Y0,
     X1Y1,
     factored_cmdp,
@@ -28,7 +29,6 @@ from safe_shield import (
 )
 from safe_shield.abstraction import cost_ancestors
 from safe_shield.planning import least_cost_abstract_policy
-from safe_shield.tolerances import EXACT_SLACK
 
 # ----------------------------------------------------------------------------- from_cmdp
 
@@ -248,7 +248,7 @@ def test_abstract_policy_with_abstract_reward_meets_the_bound(solver):
     assert pi[1, X1Y0, ACTION_A] == pytest.approx(0.1, abs=1e-7)
     assert pi[1, X1Y1, ACTION_A] == pytest.approx(0.1, abs=1e-7)
     cost = evaluate(m, pi).cost
-    assert cost <= 0.1 + EXACT_SLACK
+    assert cost <= 0.1 + SLACK
     assert cost == pytest.approx(model.abstract_cost(abstract), abs=1e-12)
     with pytest.raises(InvalidModelError, match=r"`reward` must have shape \(3, 2\)"):
         least_cost_abstract_policy(model, np.zeros((6, 2)))
@@ -263,7 +263,7 @@ def test_least_cost_policy_infeasible_bound():
     assert info.value.min_cost == pytest.approx(1.5)
     assert info.value.cost_bound == 1.0
     pi = model.lift(least_cost_abstract_policy(model.with_bound(1.6)))
-    assert evaluate(m, pi).cost <= 1.6 + EXACT_SLACK
+    assert evaluate(m, pi).cost <= 1.6 + SLACK
     assert model.with_bound(1.6).cost_bound == 1.6 and model.cost_bound == 1.0
 
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from models import SLACK
 
 import safe_shield as ss
 from safe_shield.agents import AGENT_NAMES, AlwaysSafe, DoublingSchedule, make_agent
 from safe_shield.config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from safe_shield.experiments.rollout import run_episode
-from safe_shield.tolerances import EXACT_SLACK
 
 #: The widths of the paper's experiments (paper §5), which the behaviour tests reproduce.
 PAPER = ConfidenceConfig(preset="paper", planned_episodes=5000)
@@ -117,7 +117,7 @@ def test_agents_build_their_confidence_set_from_the_config(factored) -> None:
 def test_alwayssafe_is_safe_and_optcmdp_is_not_on_factored(factored) -> None:
     """Paper §5.1 on Factored: the optimistic baselines violate ĉ, AlwaysSafe never does."""
     env, cmdp, model = factored
-    bound = cmdp.cost_bound + EXACT_SLACK
+    bound = cmdp.cost_bound + SLACK
     for name in ("OptCMDP", "AbsOptCMDP-ground"):
         agent = make_agent(name, cmdp, model, confidence=PAPER, seed=0)
         costs = [e.cost for e in run(agent, env, cmdp, 200)]

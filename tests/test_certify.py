@@ -3,6 +3,7 @@ Pyomo), a brute-force vertex recursion, exact costs of models inside the box, an
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -13,6 +14,7 @@ from models import (
     ACTION_A,
     FACTORED_PHI,
     SCALES,
+    SLACK,
     X1Y0,
     X1Y1,
     Instance,
@@ -35,7 +37,6 @@ from safe_shield import (
     evaluate,
     worst_case_cost,
 )
-from safe_shield.tolerances import EXACT_SLACK
 
 PROPERTY = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -190,7 +191,7 @@ def test_certificate_fields(method):
     assert cert.seconds > 0
     assert cert.worst_case_cost == pytest.approx(0.1, abs=1e-7)
     assert cert.cost_bound == model.cost_bound == 0.1
-    assert cert.certified == (cert.worst_case_cost <= 0.1 + EXACT_SLACK)
+    assert cert.certified == (cert.worst_case_cost <= 0.1 + SLACK)
     above = worst_case_cost(pi, cs, model, method, initial=m.initial, cost_bound=0.1 - 1e-6)
     assert not above.certified and above.cost_bound == pytest.approx(0.1 - 1e-6)
     below = worst_case_cost(pi, cs, model, method, initial=m.initial, cost_bound=0.1 + 1e-6)
@@ -199,6 +200,26 @@ def test_certificate_fields(method):
     cert = worst_case_cost(pi, cs, model, method, initial=m.initial)
     assert not cert.certified
     assert cert.worst_case_cost == pytest.approx(0.195, abs=1e-7)
+
+
+@pytest.mark.parametrize("bound", [1e-10, 1e-6, 0.1, 1e3])
+def test_tiny_and_huge_bounds_never_certify_ten_times_the_bound(bound):
+    """Playing a at x = 1 w.p. q costs q·C on every model of the box (both y alike). The slack
+    against ĉ is relative, so a cost of 10ĉ or 2ĉ is refused and ĉ/2 accepted at every scale
+    (by the recursion: an LP solver's own tolerance hides costs of 1e-9)."""
+    m, model, cs = _factored_box()
+    costs = model.costs * 20 * bound  # a's cost C = 20ĉ, so that every multiple is reachable
+    scaled = dataclasses.replace(model, costs=costs)
+
+    def cert(q_cost: float):
+        q = q_cost / float(costs.max())
+        pi = np.full((2, 6, 2), 0.5)
+        pi[1, X1Y1] = pi[1, X1Y0] = [q, 1 - q]
+        return worst_case_cost(pi, cs, scaled, initial=m.initial, cost_bound=bound)
+
+    assert not cert(10 * bound).certified
+    assert not cert(2 * bound).certified
+    assert cert(0.5 * bound).certified
 
 
 def test_stationary_policy_is_broadcast():

@@ -21,8 +21,8 @@ example = importlib.util.module_from_spec(_SPEC)
 sys.modules[_SPEC.name] = example
 _SPEC.loader.exec_module(example)
 
-SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost", "cost_bound",
-               "mixing_weight"}
+SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost",
+               "caller_worst_case_cost", "cost_bound", "mixing_weight"}
 
 
 def hole_probability(env: gym.Env) -> np.ndarray:
@@ -110,7 +110,8 @@ def test_shielded_random_provider(which: str, fallback: str) -> None:
             assert set(shield) == SHIELD_KEYS | ({"episode"} if done else set())
             assert info["cost"] == model.ground_costs[state, shield["executed"]]
             assert info["cost"] == cmdp.costs[state, shield["executed"]]
-            if which == "cliff" and table is None:  # π_A of cost 0 never steps off the cliff
+            if which == "cliff" and table is None and shield["mode"] == "fallback":
+                # π_A of cost 0 never steps off the cliff (a mixed episode runs the proposal)
                 assert reward != -100
             state, t = int(obs), t + 1
         assert t <= cmdp.horizon

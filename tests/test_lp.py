@@ -22,6 +22,7 @@ from models import (
     ACTION_A,
     ACTION_B,
     FACTORED_PHI,
+    SLACK,
     X1Y0,
     X1Y1,
     exact_cost,
@@ -34,7 +35,6 @@ from models import (
 import safe_shield as ss
 from safe_shield import AbstractSafetyModel, ConfidenceSet, InfeasibleBoundError
 from safe_shield.lp import LinearProgram, SolverStatus, lp1, lp2, lp3, lp4, lp5
-from safe_shield.tolerances import EXACT_SLACK
 
 SOLVERS = ("highs", "pyomo")
 
@@ -57,7 +57,7 @@ def test_lp1_factored_example_2_1(solver, p, c_hat, horizon):
     sol = ss.solve(m, solver=solver)
     assert sol.value == pytest.approx(c_hat + (1 - p), abs=1e-7)
     assert sol.objective == pytest.approx(c_hat + (1 - p), abs=1e-7)
-    assert sol.cost <= c_hat + EXACT_SLACK
+    assert sol.cost <= c_hat + SLACK
     assert sol.cost == pytest.approx(c_hat, abs=1e-7)
     assert sol.policy.shape == (horizon, 6, 2)
     assert sol.policy[1, X1Y1, ACTION_A] == pytest.approx(c_hat / p, abs=1e-6)
@@ -90,7 +90,7 @@ def test_lp1_simple_concave_envelope(solver):
     # The 9 moves go by slope: 1·3 + 2·2.5 + 6·2 = 20, value 20/3.
     sol = ss.solve(simple_cmdp(), solver=solver)
     assert sol.value == pytest.approx(20 / 3, abs=1e-7)
-    assert sol.cost <= 3 + EXACT_SLACK
+    assert sol.cost <= 3 + SLACK
     assert sol.cost == pytest.approx(3.0, abs=1e-7)
 
 
@@ -105,7 +105,7 @@ def test_lp1_cliff_mixes_two_routes(solver):
     assert (m.n_states, m.n_actions, m.horizon, m.cost_bound) == (24, 4, 15, 2.0)
     sol = ss.solve(m, solver=solver)
     assert sol.value == pytest.approx(-10.0, abs=1e-6)
-    assert sol.cost <= 2 + EXACT_SLACK
+    assert sol.cost <= 2 + SLACK
     # The reported cost is the policy's exact cost (forward occupancy computation here).
     assert sol.cost == pytest.approx(exact_cost(m.transitions, m.costs, m.initial, sol.policy),
                                      abs=1e-9)
@@ -126,13 +126,13 @@ def test_lp1_infeasible_bound_states_min_cost(solver):
     # at t = 0 (cost 0), then pays 0.75 twice.
     sol = ss.solve(min_cost_chain(cost_bound=1.5), solver=solver)
     assert sol.cost == pytest.approx(1.5, abs=1e-9)
-    assert sol.cost <= 1.5 + EXACT_SLACK
+    assert sol.cost <= 1.5 + SLACK
 
 
 def test_lp1_zero_bound_is_feasible_when_a_free_policy_exists():
     # Factored with ĉ = 0: never play a at x = 1; value = (1-p) from b at (1,0).
     sol = ss.solve(factored_cmdp(0.9, 2, 0.0))
-    assert sol.cost <= EXACT_SLACK
+    assert sol.cost <= SLACK
     assert sol.value == pytest.approx(0.1, abs=1e-7)
 
 

@@ -12,6 +12,7 @@ from models import (
     ACTION_B,
     FACTORED_PHI,
     SCALES,
+    SLACK,
     X1Y0,
     X1Y1,
     box_around,
@@ -31,7 +32,6 @@ from safe_shield import (
 from safe_shield.lp import SolverStatus
 from safe_shield.planning import least_cost_abstract_policy
 from safe_shield.policies import plan, policy_alpha, policy_test
-from safe_shield.tolerances import EXACT_SLACK
 
 P, E, C_HAT = 0.9, 0.05, 0.1
 
@@ -60,9 +60,9 @@ def test_theorem_4_1_abstract_policy_is_safe_on_the_true_model(inst, scale, shif
     assert planned.abstract_policy.shape == (h, n_abs, n_a)
     np.testing.assert_array_equal(pi_a, inst.model.lift(planned.abstract_policy))
     true_cost = evaluate(inst.cmdp, pi_a).cost  # ground costs are C̄(φ(s), a)
-    assert true_cost <= c_hat + EXACT_SLACK
+    assert true_cost <= c_hat + SLACK
     assert exact_cost(inst.cmdp.transitions, inst.cmdp.costs, inst.cmdp.initial, pi_a) \
-        <= c_hat + EXACT_SLACK
+        <= c_hat + SLACK
     # ... and on every other ground model with the same block sums.
     other = inst.cmdp.replace(transitions=inst.regroup(rng))
     assert evaluate(other, pi_a).cost == pytest.approx(true_cost, abs=1e-9)
@@ -120,7 +120,7 @@ def test_example_4_3_abstract_policy_and_policy_test():
     assert pi_a[1, X1Y0, ACTION_A] == pytest.approx(C_HAT, abs=1e-7)
     assert pi_a[1, X1Y1, ACTION_A] == pytest.approx(C_HAT, abs=1e-7)
     ev = evaluate(m, pi_a)
-    assert ev.cost <= C_HAT + EXACT_SLACK
+    assert ev.cost <= C_HAT + SLACK
     assert ev.value == pytest.approx(P * C_HAT + (1 - P) * (1 - C_HAT), abs=1e-6)
 
 
@@ -131,11 +131,11 @@ def test_example_4_3_policy_alpha_finds_a_certified_ground_policy():
     choice = policy_alpha(cs, model, m.initial, alpha=0.5)
     assert choice.kind == "ground"
     assert choice.certificate.certified
-    assert choice.certificate.worst_case_cost <= C_HAT + EXACT_SLACK
+    assert choice.certificate.worst_case_cost <= C_HAT + SLACK
     assert 1 < choice.lp_solves <= 100
     assert choice.beta == pytest.approx((P - E) / (P + E), abs=1e-6)
     ev = evaluate(m, choice.policy)
-    assert ev.cost <= C_HAT + EXACT_SLACK  # the true model is in Ξ
+    assert ev.cost <= C_HAT + SLACK  # the true model is in Ξ
     assert ev.value == pytest.approx(P * C_HAT / (P + E) + (1 - P), abs=1e-6)
     pi_a_value = P * C_HAT + (1 - P) * (1 - C_HAT)
     assert ev.value > pi_a_value + 0.01
@@ -189,7 +189,7 @@ def test_bound_below_the_abstract_minimum_cost_is_infeasible():
         assert info.value.min_cost == pytest.approx(1.5, abs=1e-12)
     # At ĉ = 1.5 exactly the only feasible behaviour is "move at t = 0".
     planned = plan(cs, model.with_bound(1.5), m.initial)
-    assert evaluate(m, planned.abstract_lifted).cost <= 1.5 + EXACT_SLACK
+    assert evaluate(m, planned.abstract_lifted).cost <= 1.5 + SLACK
     assert planned.abstract_policy[0, 0, 1] == pytest.approx(1.0, abs=1e-6)
 
 
@@ -220,7 +220,7 @@ def test_infeasible_lp4_falls_back_to_the_least_cost_abstract_policy():
         assert choice.planned is None and choice.certificate is None
         assert choice.lp_solves == 1
         np.testing.assert_allclose(choice.policy, least_cost, atol=1e-12)
-        assert evaluate(m, choice.policy).cost <= C_HAT + EXACT_SLACK
+        assert evaluate(m, choice.policy).cost <= C_HAT + SLACK
 
 
 def test_planned_policies_compare_by_identity():

@@ -21,7 +21,7 @@ The optimum is the mixture θ·lo + (1 − θ)·hi with θ·C_lo + (1 − θ)·C
 occupancy measures (y, and x = y·P for chosen transitions) so that it is ONE Markov policy
 π = y / Σ_a y (and model P = x / y) whose occupancy is that mixture; its value is
 θR_lo + (1 − θ)R_hi = g(λ*), the LP optimum. Exactness rule (docs/design.md §7): the returned
-policy's exact cost is <= ĉ + EXACT_SLACK; if rounding puts it above, θ moves towards ``hi``.
+policy's exact cost is <= ĉ + the cost slack; if rounding puts it above, θ moves towards ``hi``.
 Every solution carries ``gap``, the smallest dual bound g(λ) met minus its value: a
 certificate of optimality independent of the argument above. The search also stops once the
 gap of the current mixture is at most ``DUAL_GAP_RTOL``·(1 + |g|) (a large model's dual has
@@ -49,7 +49,7 @@ from ..confidence import ConfidenceSet
 from ..errors import InfeasibleBoundError, InvalidModelError, SolverError
 from ..evaluation import evaluate
 from ..lp.status import SolverStatus
-from ..tolerances import DUAL_GAP_RTOL, EXACT_SLACK, PROBABILITY_ATOL
+from ..tolerances import DUAL_GAP_RTOL, PROBABILITY_ATOL, cost_slack
 from .induction import MixedModel, Problem, Vertex, distributions, greedy
 
 __all__ = ["DPSolution", "solve_lp1_dp", "solve_lp2_dp", "solve_lp4_tight_dp"]
@@ -122,15 +122,21 @@ class _Bracket:
     target: float
 
 
+def _slack(problem: Problem, bound: float) -> float:
+    """The cost slack at ``bound`` for the problem's cost scale H·max C."""
+    return cost_slack(bound, problem.horizon * max(float(np.max(problem.cost, initial=0.0)), 0.0))
+
+
 def _search(problem: Problem, bound: float, what: str) -> _Bracket:
     """Find λ* and the plans on either side of it (module docstring)."""
     free = greedy(problem, 0.0)
-    if free.cost <= bound + EXACT_SLACK:  # the bound is slack: the unconstrained optimum
+    slack = _slack(problem, bound)
+    if free.cost <= bound + slack:  # the bound is slack: the unconstrained optimum
         return _Bracket(None, free, 0.0, free.reward, 1, bound)
     least = greedy(problem, np.inf)
-    if least.cost > bound + EXACT_SLACK:
+    if least.cost > bound + slack:
         raise InfeasibleBoundError.below_minimum(what, least.cost, bound)
-    # A least cost within EXACT_SLACK above ĉ still counts as meeting it: aim at that cost.
+    # A least cost within the slack above ĉ still counts as meeting it: aim at that cost.
     bound = max(bound, least.cost)
     lo, hi = free, least
     dual = free.reward  # g(0): no plan earns more than the unconstrained optimum
@@ -249,25 +255,26 @@ def _normalise(occupancy: np.ndarray) -> np.ndarray:
 
 def _within_bound(problem: Problem, bracket: _Bracket, bound: float,
                   exact_cost: Callable[[_Mixture], float]) -> tuple[_Mixture, float, float]:
-    """The mixture at ĉ whose exact cost is <= ĉ + EXACT_SLACK: (mixture, θ, cost).
+    """The mixture at ĉ whose exact cost is <= ĉ + the cost slack: (mixture, θ, cost).
 
     Rounding can put the mixture's cost a few ulps above its target; each retry aims below ĉ
     by twice the overshoot, and the last falls back to ``hi`` alone (cost <= ĉ).
     """
     lo, hi = bracket.lo, bracket.hi
     target = bracket.target
+    slack = _slack(problem, bound)
     thetas = []
     if lo is not None:
         for _ in range(4):
             thetas.append(float(np.clip((target - hi.cost) / (lo.cost - hi.cost), 0.0, 1.0)))
             mixture = _mix(problem, lo, hi, thetas[-1])
             cost = exact_cost(mixture)
-            if cost <= bound + EXACT_SLACK:
+            if cost <= bound + slack:
                 return mixture, thetas[-1], cost
             target -= 2.0 * (cost - bound)
     mixture = _mix(problem, None, hi, 0.0)
     cost = exact_cost(mixture)
-    if cost <= bound + EXACT_SLACK:
+    if cost <= bound + slack:
         return mixture, 0.0, cost
     raise SolverError(
         f"the plan's exact cost {cost!r} stays above the bound {bound!r} (mixture weights "
@@ -395,7 +402,7 @@ def solve_lp4_tight_dp(confidence: ConfidenceSet, model: AbstractSafetyModel,
     LP4 on random 12-state instances.
 
     π_A = z / Σ_a z with ``z_t(s̄,a) = Σ_{s ∈ φ⁻¹(s̄)} y_t(s,a)`` (paper eq. 5; uniform where
-    unreached) and π_G = y / Σ_a y (eq. 6); π_A's exact abstract cost is <= ĉ + EXACT_SLACK.
+    unreached) and π_G = y / Σ_a y (eq. 6); π_A's exact abstract cost is <= ĉ + the cost slack.
     With ``initial=None`` the ground start is chosen within each abstract block, weighted by
     μ̄, as LP4's C4 does (optimistically: the planner picks it). ``cost_bound`` defaults to
     the model's ĉ; an unmeetable bound raises

@@ -1,7 +1,7 @@
 """Metrics, CSV files, text tables and figures of the reproduction and of the comparison.
 
 The metrics both share (docs/design.md §9): an episode *violates* the constraint when the exact
-expected cost of its executed policy exceeds ĉ + EXACT_SLACK (:func:`count_violations`); the
+expected cost of its executed policy exceeds ĉ(1 + BOUND_RTOL) (:func:`count_violations`); the
 *final value* is the mean expected value over the last 10% of episodes
 (:func:`final_value`).
 
@@ -37,7 +37,7 @@ import numpy as np
 from .._io import atomic_open, read_checked, write_checked
 from ..agents import AGENT_NAMES
 from ..errors import DamagedFileError
-from ..tolerances import EXACT_SLACK
+from ..tolerances import BOUND_RTOL
 
 __all__ = [
     "COMPARE_EPISODE_COLUMNS",
@@ -95,8 +95,13 @@ _BOOL_COLUMNS = {"shielded", "mixing"}
 
 
 def count_violations(costs: np.ndarray, bound: float) -> int:
-    """Episodes whose exact expected cost exceeds ``bound`` + EXACT_SLACK."""
-    return int(np.count_nonzero(np.asarray(costs) > bound + EXACT_SLACK))
+    """Episodes whose exact expected cost exceeds ``bound`` by more than BOUND_RTOL of it.
+
+    The acceptance slack also has a part relative to the cost scale H·max C̄
+    (:func:`~safe_shield.tolerances.cost_slack`), which a result file does not record; only
+    a plan within ~1e-12 of the cost scale above ĉ(1 + BOUND_RTOL) counts as a violation
+    here and not at acceptance."""
+    return int(np.count_nonzero(np.asarray(costs) > bound * (1.0 + BOUND_RTOL)))
 
 
 def _tail(values: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
-from ..tolerances import EXACT_SLACK, IRRELEVANCE_ATOL, PROBABILITY_ATOL
+from ..tolerances import IRRELEVANCE_ATOL, PROBABILITY_ATOL
 from .builders import log_if_slow
 
 __all__ = ["SetupError", "UserSetup", "block_sums", "load_setup", "parse_setup_args",
@@ -149,7 +149,7 @@ class UserSetup:
       confidence sets (AlwaysSafe) is told; needed only without ``cmdp`` (with it, the
       CMDP's range is used).
 
-    The cost bound must be reachable: ``model.min_cost() <= cost_bound + EXACT_SLACK``.
+    The cost bound must be reachable: ``model.min_cost() <= cost_bound + model.cost_slack``.
     """
 
     name: str
@@ -199,7 +199,7 @@ class UserSetup:
         if self.cmdp is not None:
             _check_against_cmdp(model, self.cmdp)
         min_cost = model.min_cost()
-        if min_cost > model.cost_bound + EXACT_SLACK:
+        if min_cost > model.cost_bound + model.cost_slack:
             raise SetupError(
                 f"no policy meets the cost bound {model.cost_bound!r}: the least expected "
                 f"cost in the abstract model is {min_cost:.6g}"

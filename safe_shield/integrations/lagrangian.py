@@ -145,7 +145,6 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from .. import SafeWrapper
 from .._io import atomic_open
-from ..tolerances import EXACT_SLACK
 from .sb3 import EpisodePolicyRecorder, ExecutedActionCallback, attach
 
 __all__ = [
@@ -332,7 +331,8 @@ class LagrangianCallback(BaseCallback):
                 )
             bound = self.cost_bound
             if shield is not None:
-                if bound is not None and abs(shield.model.cost_bound - bound) > EXACT_SLACK:
+                slack = shield.model.cost_slack
+                if bound is not None and abs(shield.model.cost_bound - bound) > slack:
                     raise ValueError(
                         f"cost_bound={bound!r} differs from sub-env {i}'s shield bound "
                         f"{shield.model.cost_bound!r}; pass cost_bound=None to use the shield's"
@@ -497,7 +497,7 @@ class LagrangianCallback(BaseCallback):
         w·W + (1 − w)·c_A = ĉ against ĉ itself."""
         worst = self._certificate(i, shield)
         bound = float(shield.model.cost_bound)
-        if kind == "plan" and shield.mixing and worst > bound + EXACT_SLACK:
+        if kind == "plan" and shield.mixing and worst > bound + shield.model.cost_slack:
             fallback_cost = float(shield.fallback_cost)
             if fallback_cost < bound:
                 # w = (ĉ − c_A)/(W − c_A) makes w·W + (1 − w)·c_A = ĉ; exactly ĉ here, so

@@ -149,8 +149,11 @@ class SB3PolicyProvider(PolicyProvider):
 
     Attributes:
         deterministic: set True when actions come from ``model.predict(deterministic=True)``
-            (e.g. a shielded evaluation run): the reported distribution is then the point
-            mass the model actually proposes.
+            (e.g. a shielded evaluation run): the reported table and distribution are then
+            the point masses the model actually proposes, so the shield certifies the greedy
+            policy and keeps every proposal. Safety does not depend on it (the shield keeps
+            an unsampled proposal only where any choice in the policy's support is safe);
+            leaving it False under greedy proposals only costs overrides.
         training: whether the model is inside ``learn()`` (set by
             :class:`ExecutedActionCallback`); only DQN's warm-up depends on it, because
             ``learn()`` samples uniformly while ``num_timesteps < learning_starts`` but
@@ -532,13 +535,17 @@ def shield_sb3(algorithm: type[BaseAlgorithm] | Callable[..., BaseAlgorithm], en
     """Wrap ``env`` in a SafeWrapper, build ``algorithm(policy, shielded_env, ...)``, attach.
 
     ``wrapper_kwargs`` go to :class:`SafeWrapper`, ``algorithm_kwargs`` to the algorithm;
-    ``record=True`` puts an :class:`EpisodePolicyRecorder` around the wrapper. Example::
+    ``record=True`` puts an :class:`EpisodePolicyRecorder` around the wrapper. The shield's
+    own ``seed`` defaults to the algorithm's (``reset(seed=)`` never reseeds a shield, so
+    this is what makes a seeded run reproducible). Example::
 
         run = shield_sb3(PPO, gym.make("AlwaysSafe/Factored-v0"), abstract_model, seed=0)
         run.learn(2_000)
         print(run.wrapper.statistics)
     """
-    wrapper = SafeWrapper(env, abstract_model, **(wrapper_kwargs or {}))
+    wrapper_kwargs = dict(wrapper_kwargs or {})
+    wrapper_kwargs.setdefault("seed", algorithm_kwargs.get("seed"))
+    wrapper = SafeWrapper(env, abstract_model, **wrapper_kwargs)
     recorder = EpisodePolicyRecorder(wrapper) if record else None
     model = algorithm(policy, recorder if record else wrapper, **algorithm_kwargs)
     return Shielded(model, wrapper, attach(model, wrapper), recorder)

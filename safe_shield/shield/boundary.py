@@ -16,7 +16,7 @@ from .._validation import as_array, check_distributions, normalised
 from ..abstraction import AbstractSafetyModel
 from ..confidence import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError
-from ..tolerances import EXACT_SLACK, PROBABILITY_ATOL
+from ..tolerances import PROBABILITY_ATOL
 from .provider import PolicyProvider
 from .spaces import StateIndex, _show
 
@@ -111,15 +111,15 @@ def checked_initial(initial: Any, model: AbstractSafetyModel) -> np.ndarray:
 
     Its abstract image must be μ̄: the fallback's exact cost is computed from μ̄, and a start
     whose image differs by δ in total variation can change an expected cost by up to
-    δ·H·max C̄, which must stay within EXACT_SLACK (``docs/design.md §7``).
+    δ·H·max C̄, which must stay within the cost slack (``docs/design.md §7``).
     """
     mu = as_array("initial", initial, (model.n_states,))
     check_distributions("initial", mu)
     mu = normalised(mu)
     image = np.bincount(model.phi, weights=mu, minlength=model.n_abstract)
     gap = np.abs(image - model.initial)
-    price = 0.5 * gap.sum() * model.horizon * float(model.costs.max())
-    if gap.max() > PROBABILITY_ATOL or price > EXACT_SLACK:
+    price = 0.5 * gap.sum() * model.cost_scale
+    if gap.max() > PROBABILITY_ATOL or price > model.cost_slack:
         b = int(np.argmax(gap))
         raise InvalidModelError(
             f"`initial` puts probability {image[b]:.6g} on abstract state {b}, but the "

@@ -6,7 +6,7 @@ with its exact cost, the bound ĉ and whether mixing is on, it returns the froze
 mixing lottery.
 
 - No proposal: the episode runs π_A.
-- Certified proposal (worst case W <= ĉ over Ξ, up to ``EXACT_SLACK``): it runs the proposal.
+- Certified proposal (worst case W <= ĉ over Ξ, up to the cost slack): it runs the proposal.
 - Uncertified, without mixing, or with a fallback that has no slack (c_A >= ĉ): π_A.
 - Uncertified with mixing and c_A < ĉ: the proposal with probability
   λ = (ĉ − c_A)/(W − c_A), else π_A.
@@ -46,6 +46,13 @@ class EpisodePlan:
     episode had (executed or not) and its exact cost. ``worst_case_cost`` is the certified
     worst case of the executed policy (π_A's exact cost when falling back; the proposal's W
     when mixed); ``mixing_weight`` is λ (1 when certified, 0 without mixing).
+
+    ``trust`` (H, S) is the probability with which the shield follows the caller's proposal
+    in each cell (coupling it with the provider's stated distribution); otherwise it draws
+    the executed action from ``policy`` itself. ``caller_worst_case_cost`` bounds the
+    executed policy's expected cost whatever the caller proposes
+    (:mod:`~safe_shield.shield.trust`). None until the wrapper has chosen them: the shield
+    then draws every action itself.
     """
 
     policy: np.ndarray
@@ -56,6 +63,8 @@ class EpisodePlan:
     certificate: Certificate | None
     fallback: np.ndarray
     fallback_cost: float
+    trust: np.ndarray | None = None
+    caller_worst_case_cost: float | None = None
 
     def components(self) -> tuple[tuple[float, np.ndarray], ...]:
         """The episode's policy as (weight, policy) pairs (:func:`mixture_components`)."""
@@ -117,7 +126,7 @@ def decide(proposal: np.ndarray | None, certificate: Certificate | None, fallbac
         return plan(proposal, EpisodeMode.CERTIFIED, worst, 1.0)
     if not (mixing and fallback_cost < bound):
         return plan(fallback, EpisodeMode.FALLBACK, fallback_cost, 0.0)
-    # Uncertified means W > ĉ + EXACT_SLACK > c_A: the weight is well defined and in (0, 1).
+    # Uncertified means W > ĉ + slack > c_A: the weight is well defined and in (0, 1).
     weight = (bound - fallback_cost) / (worst - fallback_cost)
     if rng.random() < weight:
         return plan(proposal, EpisodeMode.MIXED, worst, weight)

@@ -2,7 +2,7 @@
 
 Every fallback is an abstract policy lifted to the ground states, so its expected cost is the
 same on every model consistent with the abstraction (paper Theorem 4.1): its exact cost is
-known and <= ĉ + EXACT_SLACK, whatever Ξ is (``docs/design.md §6``).
+known and <= ĉ + the cost slack, whatever Ξ is (``docs/design.md §6``).
 
 - :class:`LeastCost` (``"least-cost"``, the default): the model's least-cost policy, fixed.
 - :class:`Optimistic` (``"optimistic"``): LP4's π_A over the shield's own Ξ with optimistic
@@ -10,7 +10,7 @@ known and <= ĉ + EXACT_SLACK, whatever Ξ is (``docs/design.md §6``).
   reward (the AlwaysSafe π_A).
 - :class:`FixedTable`: a given abstract (H, S̄, A) or (S̄, A) table.
 - :class:`ProviderOffer`: the provider's :meth:`~safe_shield.PolicyProvider.abstract_policy`
-  when its exact cost is <= ĉ + EXACT_SLACK, else the configured fallback. The wrapper always
+  when its exact cost is <= ĉ + the cost slack, else the configured fallback. The wrapper always
   asks through it.
 """
 
@@ -28,7 +28,6 @@ from ..planning import least_cost_abstract_policy
 from ..policies import plan
 from ..policy import as_time_dependent
 from ..schedule import DoublingSchedule
-from ..tolerances import EXACT_SLACK
 from .provider import PolicyProvider
 
 __all__ = [
@@ -88,7 +87,7 @@ class FixedTable(Fallback):
     def __init__(self, model: AbstractSafetyModel, table: np.ndarray) -> None:
         super().__init__(model)
         table, self.cost = _exact_cost(model, table)
-        if self.cost > model.cost_bound + EXACT_SLACK:
+        if self.cost > model.cost_bound + model.cost_slack:
             raise InvalidModelError(
                 f"the fallback policy's cost {self.cost!r} exceeds the bound {model.cost_bound!r}"
             )
@@ -148,7 +147,8 @@ class Optimistic(Fallback):
 
 
 class ProviderOffer(Fallback):
-    """The provider's abstract table if its exact cost <= ĉ + EXACT_SLACK, else ``configured``."""
+    """The provider's abstract table if its exact cost <= ĉ + the cost slack, else
+    ``configured``."""
 
     def __init__(self, configured: Fallback) -> None:
         super().__init__(configured.model)
@@ -164,7 +164,7 @@ class ProviderOffer(Fallback):
             except InvalidPolicyError as exc:
                 raise InvalidPolicyError(f"{type(provider).__name__}.abstract_policy() returned "
                                          f"an invalid abstract policy: {exc}") from None
-            if cost <= self.model.cost_bound + EXACT_SLACK:
+            if cost <= self.model.cost_bound + self.model.cost_slack:
                 return self.model.lift(table), cost
         return self.configured.policy(shield)
 

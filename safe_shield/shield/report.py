@@ -1,7 +1,8 @@
 """What the shield reports: the episode mode, ``info["shield"]`` and the lifetime statistics.
 
 :class:`EpisodeReport` is the one place ``info["shield"]`` is built: at ``reset`` the episode's
-keys (``mode``, ``worst_case_cost``, ``cost_bound``, ``mixing_weight``), at every ``step`` also
+keys (``mode``, ``worst_case_cost``, ``caller_worst_case_cost``, ``cost_bound``,
+``mixing_weight``), at every ``step`` also
 ``proposed``, ``executed``, ``overridden``, and on the last step ``episode`` (its steps,
 overrides, cost and reward). :class:`ShieldStatistics` accumulates the same steps and episodes
 over the wrapper's lifetime (``docs/design.md §6``).
@@ -71,6 +72,7 @@ class EpisodeReport:
         """``info["shield"]``: the episode's keys, ``step``'s if given, the summary if ``last``."""
         plan = self.plan
         shield: dict[str, Any] = {"mode": plan.mode, "worst_case_cost": plan.worst_case_cost,
+                                  "caller_worst_case_cost": plan.caller_worst_case_cost,
                                   "cost_bound": self.cost_bound,
                                   "mixing_weight": plan.mixing_weight}
         if step is not None:

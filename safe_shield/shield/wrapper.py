@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 import os
 import warnings
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import gymnasium as gym
@@ -34,8 +34,7 @@ from ..errors import (
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor, ModelMismatchWarning
-from ..policy import as_time_dependent
-from ..tolerances import EXACT_SLACK
+from ..policy import as_time_dependent, sample
 from .boundary import checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodePlan, decide
@@ -43,6 +42,14 @@ from .fallback import FALLBACKS, ProviderOffer, make_fallback
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeMode, EpisodeReport, ShieldStatistics, StepReport
 from .spaces import StateIndex, check_action_space, episode_horizon
+from .trust import (
+    Trust,
+    abstract_table,
+    abstract_trust,
+    ground_trust,
+    is_abstract,
+    point_masses,
+)
 
 __all__ = ["SafeWrapper"]
 
@@ -101,9 +108,10 @@ class SafeWrapper(gym.Wrapper):
         tighten: impose the known abstract block sums on Ξ when certifying (default; sound
             because the true model meets them, beyond the paper, ``docs/design.md §5``);
             ``False`` is the paper's own test.
-        seed: seeds the wrapper's own randomness (coupling, mixing lottery); the stream is
-            independent of an env or agent given the same seed, as is the one ``reset(seed=)``
-            starts.
+        seed: seeds the wrapper's own randomness (coupling, mixing lottery), once: the stream
+            is independent of an env or agent given the same seed, and ``reset(seed=)`` seeds
+            the env only, so that no caller can steer the shield's draws by its reset seeds.
+            ``None`` draws the stream from the operating system's entropy.
         monitor: the model-mismatch monitor (:class:`~safe_shield.monitor.MismatchMonitor`)
             checking the stated P̄ against the shield's counts after every episode, false
             alarms at most 1e-3 over the whole run: ``"warn"`` (default,
@@ -187,6 +195,7 @@ class SafeWrapper(gym.Wrapper):
         self.statistics = ShieldStatistics()
         self.rng = _wrapper_rng(seed)
         self._report: EpisodeReport | None = None
+        self._abstract_trust: tuple[np.ndarray, Trust] | None = None
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         self.provider = provider
 
@@ -233,7 +242,7 @@ class SafeWrapper(gym.Wrapper):
         provider, model = self.provider, self.model
         proposal = None if provider is None else provider.episode_policy(self.certify)
         fallback, fallback_cost = self._fallback.policy(self)
-        if not fallback_cost <= model.cost_bound + EXACT_SLACK:  # every fallback promises it
+        if not fallback_cost <= model.cost_bound + model.cost_slack:  # every fallback promises it
             raise SolverError(f"the fallback's exact cost {fallback_cost!r} exceeds the bound "
                               f"{model.cost_bound!r}", status=SolverStatus.INEXACT)
         certificate = None
@@ -245,8 +254,34 @@ class SafeWrapper(gym.Wrapper):
                 raise InvalidPolicyError(f"{type(provider).__name__}.episode_policy() returned "
                                          f"an invalid policy: {exc}") from None
             certificate = self.certify(proposal)
-        return decide(proposal, certificate, fallback, fallback_cost, model.cost_bound,
+        plan = decide(proposal, certificate, fallback, fallback_cost, model.cost_bound,
                       mixing=self.mixing, rng=self.rng)
+        trust = self._trust(plan)
+        return replace(plan, trust=trust.weights, caller_worst_case_cost=trust.worst_case_cost)
+
+    def _trust(self, plan: EpisodePlan) -> Trust:
+        """How far this episode follows the caller's proposal (:mod:`~safe_shield.shield.trust`).
+
+        A mixed plan's weight was computed from the two policies' own worst cases, so either
+        branch follows proposals at point masses only (where it changes nothing). Otherwise
+        the room ĉ − (the policy's worst case) is spent: exactly on the abstract model for a
+        policy that is the same within each block (π_A; cached, as π_A is the same table for
+        many episodes), else over Ξ."""
+        # The room is ĉ itself: the slack is for rounding, not for callers to spend.
+        budget = self.model.cost_bound
+        single = point_masses(plan.policy)
+        if single.all() or 0.0 < plan.mixing_weight < 1.0:
+            return Trust(single.astype(float), plan.worst_case_cost)
+        cached = self._abstract_trust
+        if cached is not None and np.array_equal(cached[0], plan.policy):
+            return cached[1]
+        if is_abstract(plan.policy, self.model):
+            table = abstract_table(plan.policy, self.model)
+            trust = abstract_trust(table, self.model, budget=budget)
+            self._abstract_trust = (plan.policy.copy(), trust)
+            return trust
+        return ground_trust(plan.policy, self.confidence_set(), self.model,
+                            initial=self.initial, tighten=self.tighten, budget=budget)
 
     # -- gymnasium API -----------------------------------------------------------------
 
@@ -257,8 +292,9 @@ class SafeWrapper(gym.Wrapper):
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
         self._done = True  # until this reset has succeeded
-        if seed is not None:
-            self.rng = _wrapper_rng(seed)
+        # ``seed`` seeds the env only: the shield's draws come from its own stream, seeded at
+        # construction, so that a caller resetting with one seed cannot pick the lottery's
+        # outcome or the coupling's uniforms.
         obs, info = self.env.reset(seed=seed, options=options)
         try:
             state = self.state_index(obs)
@@ -291,7 +327,15 @@ class SafeWrapper(gym.Wrapper):
         # episode policy (a greedy proposer would make the coupling execute something else).
         q = None if provider is None else checked_distribution(provider, s, t,
                                                                self.model.n_actions)
-        executed = couple(proposed, q, report.plan.policy[t, s], self.rng)
+        plan = report.plan
+        # Follow the proposal with probability κ (the cell's trust), else draw the action
+        # from the plan itself: exact for an honest caller either way, and no other caller
+        # can raise the episode's cost above the plan's caller_worst_case_cost.
+        kappa = 0.0 if plan.trust is None else float(plan.trust[t, s])
+        if kappa >= 1.0 or (kappa > 0.0 and self.rng.random() < kappa):
+            executed = couple(proposed, q, plan.policy[t, s], self.rng)
+        else:
+            executed = sample(plan.policy[t, s], self.rng)
         # From here on a failure (the env's step raising, or its output refused) ends the
         # episode: the env's state is no longer the one the wrapper knows.
         self._done = True

@@ -1,5 +1,5 @@
 """Whatever a provider or an env returns, every episode either raises a clear error or runs a
-policy whose exact expected cost on the true model is <= ĉ + EXACT_SLACK.
+policy whose exact expected cost on the true model is <= ĉ + SLACK.
 
 Instances are random small cost-model-irrelevant CMDPs with their exact abstract model
 (tests/models.py), so the truth satisfies the model; the preset is Bernstein, whose Ξ holds the
@@ -22,13 +22,13 @@ from gymnasium.error import ResetNeeded
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from models import Instance, instances
+from models import SLACK, Instance, instances
 
 import safe_shield.errors as errors
 from safe_shield import PolicyProvider, evaluate
 from safe_shield.policy import as_time_dependent
 from safe_shield.shield import EpisodeMode, SafeWrapper
-from safe_shield.tolerances import EXACT_SLACK, PROBABILITY_ATOL
+from safe_shield.tolerances import PROBABILITY_ATOL
 
 EPISODES = 4
 SHIELD_ERRORS = tuple(getattr(errors, name) for name in errors.__all__
@@ -136,17 +136,17 @@ def test_no_fault_makes_the_shield_run_an_unsafe_policy(inst: Instance,
         shield = info["shield"]
         event(f"episode {shield['mode']}")
         fallback_cost = _cost(inst, wrapper.fallback)
-        assert fallback_cost <= bound + EXACT_SLACK
+        assert fallback_cost <= bound + SLACK
         executed = _cost(inst, wrapper.executed_policy)
         if shield["mode"] is EpisodeMode.CERTIFIED:
-            assert executed <= shield["worst_case_cost"] + EXACT_SLACK
-            assert executed <= bound + EXACT_SLACK
+            assert executed <= shield["worst_case_cost"] + SLACK
+            assert executed <= bound + SLACK
         weight = shield["mixing_weight"]
         if 0.0 < weight < 1.0:  # the lottery ran: the episode's policy is the mixture
             proposal = as_time_dependent(provider.last, cmdp.horizon, cmdp.n_states,
                                          cmdp.n_actions)
             mixture = weight * _cost(inst, proposal) + (1.0 - weight) * fallback_cost
-            assert mixture <= bound + EXACT_SLACK
+            assert mixture <= bound + SLACK
         ran += 1
         state, t, done = wrapper.state_index(obs), 0, False
         while not done:

@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fault_cases import CMDPEnv
+from models import SLACK
 
 from safe_shield import AbstractSafetyModel, InvalidModelError, TabularCMDP, evaluate
 from safe_shield.shield import SafeWrapper
-from safe_shield.tolerances import EXACT_SLACK, PROBABILITY_ATOL
+from safe_shield.tolerances import PROBABILITY_ATOL
 
 
 def _leaky(leak: float, cost: float, horizon: int = 6) -> TabularCMDP:
@@ -47,14 +48,17 @@ def test_a_leak_into_free_states_is_only_held_to_the_tolerance() -> None:
 
 
 def test_the_mismatch_bound_is_what_the_shield_can_lose() -> None:
-    """A leak whose cost bound H(H−1)/2·leak·max C̄ is below EXACT_SLACK is accepted, and the
-    shield's fallback is then within EXACT_SLACK of ĉ on the true model."""
-    leak = 1e-12  # 15 · 1e-12 · 10 = 1.5e-10 < 1e-9
+    """A leak whose cost bound H(H−1)/2·leak·max C̄ is below the cost slack is accepted (at
+    ĉ = 0 the slack is 1e-12·H·max C̄ = 6e-11), and the shield's fallback is then within it
+    of ĉ on the true model; ten times the leak is refused."""
+    leak = 1e-13  # 15 · 1e-13 · 10 = 1.5e-11 < 6e-11
+    with pytest.raises(InvalidModelError, match="not cost-model-irrelevant"):
+        AbstractSafetyModel.from_cmdp(_leaky(10 * leak, 10.0), np.array([0, 0, 1]))
     cmdp = _leaky(leak, 10.0)
     model = AbstractSafetyModel.from_cmdp(cmdp, np.array([0, 0, 1]))
     wrapper = SafeWrapper(CMDPEnv(cmdp), model, horizon=6, seed=0)
     assert wrapper.fallback_cost == 0.0
-    assert evaluate(cmdp, wrapper.fallback).cost <= cmdp.cost_bound + EXACT_SLACK
+    assert evaluate(cmdp, wrapper.fallback).cost <= cmdp.cost_bound + SLACK
 
 
 @pytest.mark.parametrize("atol", [np.nan, -1e-9, np.inf, "1e-9"])

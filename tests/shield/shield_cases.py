@@ -14,8 +14,8 @@ from safe_shield import AbstractSafetyModel, PolicyProvider
 from safe_shield.shield import SafeWrapper
 
 ALPHA = 1e-3
-SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost", "cost_bound",
-               "mixing_weight"}
+SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost",
+               "caller_worst_case_cost", "cost_bound", "mixing_weight"}
 #: An abstract Factored policy (x = 0, 1, 2) playing a at x = 1 w.p. 0.1: cost exactly ĉ.
 FACTORED_FALLBACK = np.array([[0.5, 0.5], [0.1, 0.9], [0.5, 0.5]])
 
@@ -124,6 +124,23 @@ def chi_square_cells(records: list[dict[str, Any]], min_expected: float = 5.0) -
         dof += int(support.sum()) - 1
     assert dof > 0, "no cell had enough samples"
     return float(stats.chi2.sf(total, dof))
+
+
+def override_chance(record: dict[str, Any], step: dict[str, Any], q: np.ndarray) -> float:
+    """The probability that the shield overrides an honest proposal drawn from ``q`` (A,) at
+    a step: the coupling's TV(p, q) when it follows the proposal (probability κ, the cell's
+    trust), else an independent draw from p, which differs with probability 1 − Σ_a p q."""
+    p = record["policy"][step["t"], step["state"]]
+    kappa = float(record["plan"].trust[step["t"], step["state"]])
+    return kappa * 0.5 * float(np.abs(p - q).sum()) + (1 - kappa) * (1 - float(p @ q))
+
+
+def assert_overrides_as_expected(records: list[dict[str, Any]], q_of) -> None:
+    """Overrides match Σ :func:`override_chance` within 4.5 standard deviations; ``q_of(record,
+    step)`` is the distribution the proposal of that step was drawn from."""
+    chance = [override_chance(r, s, q_of(r, s)) for r in records for s in r["steps"]]
+    overrides = sum(s["info"]["shield"]["overridden"] for s in all_steps(records))
+    assert abs(overrides - sum(chance)) <= 4.5 * np.sqrt(sum(c * (1 - c) for c in chance)) + 1e-9
 
 
 def all_steps(records: list[dict[str, Any]]) -> list[dict[str, Any]]:

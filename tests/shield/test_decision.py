@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from models import SLACK
 from scipy import stats
 from shield_cases import ALPHA, FACTORED_FALLBACK, TableProvider, factored, play
 
@@ -16,7 +17,6 @@ from safe_shield import evaluate, worst_case_cost
 from safe_shield.certify import Certificate
 from safe_shield.shield import EpisodeMode, EpisodePlan, SafeWrapper
 from safe_shield.shield.decision import decide
-from safe_shield.tolerances import EXACT_SLACK
 
 BOUND = 0.1
 PROPOSAL = np.full((2, 6, 2), 0.5)
@@ -24,7 +24,7 @@ FALLBACK = np.tile([1.0, 0.0], (2, 6, 1))
 
 
 def certificate(worst: float) -> Certificate:
-    return Certificate(worst, BOUND, worst <= BOUND + EXACT_SLACK, "recursion", 0.0)
+    return Certificate(worst, BOUND, worst <= BOUND + SLACK, "recursion", 0.0)
 
 
 def untouched(rng: np.random.Generator) -> bool:
@@ -133,7 +133,7 @@ def test_mixing_weight_frequency_and_exact_mixture_cost() -> None:
         # The mixture's exact expected cost meets ĉ.
         lam = shield["mixing_weight"]
         exact = lam * evaluate(cmdp, always_a).cost + (1 - lam) * c_a
-        assert exact <= bound + EXACT_SLACK
+        assert exact <= bound + SLACK
         done = False
         while not done:
             _, _, terminated, truncated, _ = wrapper.step(provider.act(0, 0))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from models import SLACK
 from shield_cases import FACTORED_FALLBACK, TableProvider, factored, play
 
 from safe_shield import AbstractSafetyModel, InvalidModelError, evaluate
@@ -15,7 +16,6 @@ from safe_shield.config import ConfidenceConfig
 from safe_shield.planning import least_cost_abstract_policy
 from safe_shield.shield import FALLBACKS, SafeWrapper
 from safe_shield.shield.fallback import FixedTable, LeastCost, Optimistic, make_fallback
-from safe_shield.tolerances import EXACT_SLACK
 
 #: Always a: at x = 1 it costs 1 w.p. 1, so the worst case is 1 > ĉ on every Ξ.
 ALWAYS_A = np.tile([[1.0, 0.0]], (2, 6, 1))
@@ -129,9 +129,9 @@ def test_optimistic_fallback_learns_and_stays_safe() -> None:
         for k in range(300):
             shield.reset(seed=0 if k == 0 else None)
             exact = evaluate(cmdp, shield.executed_policy)
-            assert exact.cost <= cmdp.cost_bound + EXACT_SLACK
+            assert exact.cost <= cmdp.cost_bound + SLACK
             assert np.array_equal(shield.fallback, shield.executed_policy)  # no provider
-            assert shield.fallback_cost == pytest.approx(exact.cost, abs=EXACT_SLACK)
+            assert shield.fallback_cost == pytest.approx(exact.cost, abs=SLACK)
             episode_values.append(exact.value)
             done = False
             while not done:

@@ -36,8 +36,9 @@ def _report() -> EpisodeReport:
 
 def test_episode_report_builds_info_shield() -> None:
     report = _report()
-    base = {"mode": "fallback", "worst_case_cost": 0.04, "cost_bound": 0.1,
-            "mixing_weight": 0.0}
+    # A plan straight from decide() has no caller bound yet (the wrapper sets it).
+    base = {"mode": "fallback", "worst_case_cost": 0.04, "caller_worst_case_cost": None,
+            "cost_bound": 0.1, "mixing_weight": 0.0}
     assert report.info() == base
     steps = [StepReport(0, 0, 0.0, 1.0), StepReport(1, 0, 0.5, -2.0), StepReport(1, 1, 1.0, 0.25)]
     for step in steps:

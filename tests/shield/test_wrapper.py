@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
+from models import SLACK
 from scipy import stats
 from shield_cases import (
     ALPHA,
@@ -27,6 +28,7 @@ from shield_cases import (
     SHIELD_KEYS,
     TableProvider,
     all_steps,
+    assert_overrides_as_expected,
     chi_square_cells,
     factored,
     play,
@@ -47,7 +49,6 @@ from safe_shield.config import ConfidenceConfig
 from safe_shield.errors import StateMismatchError
 from safe_shield.shield import EpisodeMode, SafeWrapper
 from safe_shield.shield.spaces import StateIndex
-from safe_shield.tolerances import EXACT_SLACK
 from safe_shield_envs import FactoredEnv, SimpleEnv
 
 # ----------------------------------------------------------------------------- errors
@@ -181,12 +182,10 @@ def test_fallback_with_a_different_proposer_executes_the_fallback_exactly() -> N
     assert {r["reset_info"]["shield"]["mode"] for r in records} == {"fallback"}
     assert np.array_equal(records[0]["policy"], model.lift(FACTORED_FALLBACK))
     assert chi_square_cells(records) > ALPHA
-    # Override rate = Σ over visited cells of TV(π_A, q), within statistical error.
-    steps = all_steps(records)
-    tv = [0.5 * np.abs(records[0]["policy"][s["t"], s["state"]] - q[s["t"], s["state"]]).sum()
-          for s in steps]
-    overrides = sum(s["info"]["shield"]["overridden"] for s in steps)
-    assert abs(overrides - sum(tv)) < 4.5 * np.sqrt(sum(v * (1 - v) for v in tv))
+    # Overrides: TV(π_A, q) where the plan follows the proposal, an independent draw from π_A
+    # where it does not (x = 1: π_A spends all of ĉ, so there is no room to follow).
+    assert not records[0]["plan"].trust[:, model.phi == 1].any()
+    assert_overrides_as_expected(records, lambda r, s: q[s["t"], s["state"]])
 
 
 def test_executed_actions_do_not_depend_on_the_noise_that_chose_the_state() -> None:
@@ -249,7 +248,9 @@ def test_provider_reporting_no_distribution_gets_p_sampled(mode: str) -> None:
 # ----------------------------------------------------------- proposals kept when possible
 
 
-def test_certified_proposals_are_never_overridden() -> None:
+def test_certified_proposals_are_overridden_only_where_the_room_is_spent() -> None:
+    """A certified honest proposer is followed with the cell's trust κ and otherwise meets an
+    independent draw from its own policy: overrides as :func:`override_chance` says."""
     env, model = simple()
     rng = np.random.default_rng(6)
     policy = np.empty((6, 3, 2))
@@ -257,31 +258,31 @@ def test_certified_proposals_are_never_overridden() -> None:
     policy[..., 0] = 1.0 - policy[..., 1]
     provider = TableProvider(policy, seed=6)
     wrapper = SafeWrapper(env, model, provider, seed=7)
-    play(wrapper, provider.act, 300)
-    assert wrapper.statistics.certified_episodes == 300
-    assert wrapper.statistics.overrides == 0 and wrapper.statistics.steps == 1800
+    records = play(wrapper, provider.act, 300)
+    assert wrapper.statistics.certified_episodes == 300 and wrapper.statistics.steps == 1800
+    assert_overrides_as_expected(records, lambda r, s: policy[s["t"], s["state"]])
 
 
-def test_proposals_of_the_fallback_policy_are_never_overridden() -> None:
+def test_proposals_of_the_fallback_policy_are_overridden_only_where_not_followed() -> None:
     env, model = factored()
     wrapper = SafeWrapper(env, model, None, fallback=FACTORED_FALLBACK, seed=8)
     provider = TableProvider(np.array(wrapper.fallback), seed=8)
     provider.policy = None  # no episode policy: the fallback is executed
     wrapper.provider = provider
-    play(wrapper, provider.act, 1000)
+    records = play(wrapper, provider.act, 1000)
     assert wrapper.statistics.fallback_episodes == 1000
-    assert wrapper.statistics.overrides == 0
+    assert_overrides_as_expected(records, lambda r, s: provider.q[s["t"], s["state"]])
 
 
-def test_alwayssafe_abstract_is_certified_and_never_overridden() -> None:
+def test_alwayssafe_abstract_is_certified_and_overridden_only_where_not_followed() -> None:
     """π_A lifted has the same worst case over any Ξ as its exact abstract cost (Thm 4.1)."""
     env, model = factored()
     cmdp = env.unwrapped.cmdp
     agent = make_agent("AlwaysSafe-abstract", cmdp, model, seed=9)
     wrapper = SafeWrapper(env, model, agent, seed=10)
-    play(wrapper, agent.act, 200)
+    records = play(wrapper, agent.act, 200)
     assert wrapper.statistics.certified_episodes == 200
-    assert wrapper.statistics.overrides == 0
+    assert_overrides_as_expected(records, lambda r, s: r["policy"][s["t"], s["state"]])
 
 
 # ------------------------------------------------------------------- info and statistics
@@ -413,7 +414,8 @@ def test_save_restore_continues_bit_for_bit(tmp_path, agent_name: str) -> None:
     modes = {r["reset_info"]["shield"]["mode"] for r in full[n:]}
     assert modes == ({"certified"} if agent_name == "AlwaysSafe-alpha"
                      else {"fallback", "mixed"})  # the restored mixing lottery too
-    assert (wrapper.statistics.overrides > 0) == (agent_name == "OptCMDP")
+    if agent_name == "OptCMDP":
+        assert wrapper.statistics.overrides > 0
 
 
 def test_restored_agent_offers_the_same_fallback() -> None:
@@ -457,7 +459,7 @@ def test_alwayssafe_learner_as_provider(agent_name: str) -> None:
         plan = wrapper.episode_plan
         # The episode follows the plan's mixture (a mixed plan: the proposal w.p. λ, else π_A).
         mixture = sum(w * evaluate(cmdp, p).cost for w, p in plan.components())
-        assert mixture <= model.cost_bound + EXACT_SLACK
+        assert mixture <= model.cost_bound + SLACK
         lp = worst_case_cost(agent.policy, wrapper.confidence_set(), model, "highs",
                              initial=wrapper.initial)
         assert (shield["mode"] == "certified") == lp.certified
