@@ -1,21 +1,28 @@
-"""The files safe_shield writes and reads back: atomic, permission-correct and verified.
+"""The files safe_shield writes and reads back: atomic, permission-correct, verified, and data.
 
 - :func:`atomic_open`: write a temporary file beside the target, then rename it over the
   target; the result gets the permissions the umask allows (``0o666 & ~umask``), not
-  mkstemp's 0600.
+  mkstemp's 0600. A full disk (ENOSPC) raises :class:`~safe_shield.errors.DiskFullError`
+  naming the file, the bytes it needs and those free, with the target as it was and the
+  temporary removed.
 - Sealed files (checkpoints, shield saves, transition counts, comparison results): one ASCII
   header line, then the payload::
 
       safe-shield-sealed 1 <kind> <version> <payload bytes> <sha256>\\n<payload>
 
   The SHA-256 covers the header up to the digest and the whole payload, so a changed bit
-  anywhere is found. :func:`read_sealed` verifies before it returns a byte, and
-  :func:`read_sealed_pickle` unpickles only a verified payload.
+  anywhere is found. :func:`read_sealed` verifies before it returns a byte.
+- Data payloads (:func:`encode_data` / :func:`decode_data`, sealed by
+  :func:`write_sealed_data` / :func:`read_sealed_data`): a tree of dicts, lists, JSON
+  scalars and numeric numpy arrays as one JSON line followed by the arrays in ``.npy``
+  format, read back with ``allow_pickle=False``. Nothing in such a file is code: reading
+  one cannot run anything, whoever wrote it. The seal detects damage, not intent, so what
+  it holds must still be validated by the reader.
 - Checked text files (CSV, ``config.json``): the file itself stays plain (pandas, ``csv``,
   ``json`` read it as before) and a sidecar ``<name>.sha256`` in ``sha256sum`` format, with
   a comment line naming the kind and format version, carries its digest
-  (``sha256sum -c <name>.sha256`` checks it too). The sidecar is written first, so a file
-  never exists without one.
+  (``sha256sum -c <name>.sha256`` checks it too). The sidecar is renamed into place first,
+  so a file never exists without one.
 - :func:`remove_stale_temporaries`: the ``.<name>.*.tmp`` files a killed write left.
 
 A file that fails its check raises :class:`~safe_shield.errors.DamagedFileError` naming it and
@@ -25,27 +32,35 @@ what to do (docs/design.md §9).
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
+import io
+import json
+import math
 import os
-import pickle
+import shutil
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from .errors import DELETE_TO_RERUN, DamagedFileError
+import numpy as np
+
+from .errors import DELETE_TO_RERUN, DamagedFileError, DiskFullError
 
 __all__ = [
     "atomic_open",
+    "decode_data",
+    "encode_data",
     "read_checked",
     "read_sealed",
     "read_sealed_any",
-    "read_sealed_pickle",
+    "read_sealed_data",
     "remove_stale_temporaries",
     "sidecar_path",
     "write_checked",
     "write_sealed",
-    "write_sealed_pickle",
+    "write_sealed_data",
 ]
 
 _MAGIC = b"safe-shield-sealed"
@@ -71,27 +86,94 @@ def _umask() -> int:
     return mask
 
 
+def _free_bytes(folder: Path) -> int | None:
+    """Bytes free for this process in ``folder``'s file system, or None if it cannot tell."""
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
+def _is_full(error: BaseException) -> bool:
+    return isinstance(error, OSError) and error.errno == errno.ENOSPC
+
+
+def _temporary(path: Path) -> tuple[int, str]:
+    """A new ``.<name>.<random>.tmp`` beside ``path`` (its folder created): (fd, name)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+
+
+def _publish(tmp: str, path: Path) -> None:
+    # mkstemp creates 0600; a results file gets what open() would have given it.
+    os.chmod(tmp, 0o666 & ~_umask())
+    os.replace(tmp, path)
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     """Open a temporary file that replaces ``path`` only when the block exits cleanly.
 
     A crash (or kill) mid-write leaves the previous file intact, never half a file; the
     temporary it leaves is ``.<name>.<random>.tmp`` beside ``path``
-    (:func:`remove_stale_temporaries`).
+    (:func:`remove_stale_temporaries`). A full disk raises
+    :class:`~safe_shield.errors.DiskFullError` (``path`` unchanged, no temporary left).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = _temporary(path)
+    except OSError as error:
+        if _is_full(error):
+            raise DiskFullError(path, 1, _free_bytes(path.parent), exact=False) from None
+        raise
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
-        # mkstemp creates 0600; a results file gets what open() would have given it.
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
+        _publish(tmp, path)
+    except BaseException as error:
+        written = _size(tmp)
         Path(tmp).unlink(missing_ok=True)
+        if _is_full(error):  # what reached the disk; the rest of the file was still to come
+            raise DiskFullError(path, written, _free_bytes(path.parent), exact=False) from None
+        raise
+
+
+def _size(name: str) -> int:
+    try:
+        return os.stat(name).st_size
+    except OSError:
+        return 0
+
+
+def _write_atomically(files: Sequence[tuple[Path, bytes]]) -> None:
+    """Write each (path, data) to a temporary, fsync them all, then rename them in order.
+
+    Nothing is renamed before every temporary is complete, so a full disk (ENOSPC, raised as
+    :class:`~safe_shield.errors.DiskFullError` naming the file that did not fit) leaves every
+    target as it was and no temporary behind.
+    """
+    made: list[tuple[str, Path]] = []
+    current = files[0][0]
+    try:
+        for path, data in files:
+            current = path
+            fd, tmp = _temporary(path)
+            made.append((tmp, path))
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+        for tmp, path in made:
+            current = path
+            _publish(tmp, path)
+    except BaseException as error:
+        for tmp, _ in made:
+            Path(tmp).unlink(missing_ok=True)
+        if _is_full(error):
+            needed = next(len(data) for path, data in files if path == current)
+            raise DiskFullError(current, needed, _free_bytes(current.parent)) from None
         raise
 
 
@@ -137,9 +219,8 @@ def write_sealed(path: str | os.PathLike, payload: bytes, *, kind: str, version:
     _check_token("kind", kind)
     head = b"%s %d %s %d %d" % (_MAGIC, _CONTAINER, kind.encode("ascii"), int(version),
                                  len(payload))
-    with atomic_open(path, "wb") as handle:
-        handle.write(head + b" " + _digest(head, payload).encode("ascii") + b"\n")
-        handle.write(payload)
+    data = head + b" " + _digest(head, payload).encode("ascii") + b"\n" + payload
+    _write_atomically([(Path(path), data)])
 
 
 def read_sealed_any(path: str | os.PathLike,
@@ -177,31 +258,184 @@ def read_sealed(path: str | os.PathLike, *, kind: str, version: int,
     """The verified payload of a file :func:`write_sealed` wrote with ``kind`` and
     ``version``; anything else raises :class:`~safe_shield.errors.DamagedFileError`."""
     found_kind, found_version, payload = read_sealed_any(path, remedy)
+    _check_kind(path, found_kind, found_version, kind, version, remedy)
+    return payload
+
+
+def _check_kind(path: str | os.PathLike, found_kind: str, found_version: int, kind: str,
+                version: int, remedy: str) -> None:
     if found_kind != kind:
         raise DamagedFileError(path, f"holds a {found_kind!r} file, not a {kind!r} file",
                                remedy)
     if found_version != version:
         raise DamagedFileError(path, f"{kind} format version {found_version}, this "
                                      f"safe_shield reads version {version}", remedy)
-    return payload
 
 
-def write_sealed_pickle(path: str | os.PathLike, obj: Any, *, kind: str,
-                        version: int) -> None:
-    """:func:`write_sealed` of ``pickle.dumps(obj)``."""
-    write_sealed(path, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL), kind=kind,
-                 version=version)
+def read_sealed_data(path: str | os.PathLike, *, kind: str, version: int,
+                     remedy: str = DELETE_TO_RERUN, pickled: Collection[int] = (),
+                     pickled_remedy: str | None = None) -> Any:
+    """The tree :func:`write_sealed_data` stored, verified and decoded (never unpickled).
 
-
-def read_sealed_pickle(path: str | os.PathLike, *, kind: str, version: int,
-                       remedy: str = DELETE_TO_RERUN) -> Any:
-    """The object :func:`write_sealed_pickle` stored, unpickled only once verified."""
-    payload = read_sealed(path, kind=kind, version=version, remedy=remedy)
+    A file of one of the ``pickled`` format versions (written by an earlier safe_shield as a
+    pickle) is refused unread, with ``pickled_remedy`` (default ``remedy``); anything else
+    that is not a data payload of ``kind`` and ``version`` raises
+    :class:`~safe_shield.errors.DamagedFileError` with ``remedy``.
+    """
+    found_kind, found_version, payload = read_sealed_any(path, remedy)
+    if found_kind == kind and found_version in pickled:
+        raise DamagedFileError(
+            path, f"{kind} format version {found_version} was written by an earlier version "
+                  "of safe_shield that stored pickles, which cannot be loaded safely "
+                  "(unpickling a file can run any code)", pickled_remedy or remedy)
+    _check_kind(path, found_kind, found_version, kind, version, remedy)
     try:
-        return pickle.loads(payload)
-    except Exception as error:  # verified bytes that do not unpickle here (e.g. moved code)
-        raise DamagedFileError(path, f"verified but unreadable ({error!r})", remedy) from None
+        return decode_data(payload)
+    except ValueError as error:
+        raise DamagedFileError(path, f"verified but not a data payload ({error})",
+                               remedy) from None
 
+
+def write_sealed_data(path: str | os.PathLike, tree: Any, *, kind: str, version: int) -> None:
+    """:func:`write_sealed` of :func:`encode_data` of ``tree``."""
+    write_sealed(path, encode_data(tree), kind=kind, version=version)
+
+
+# --- data payloads: JSON and .npy arrays, nothing that runs -----------------------------------
+
+#: The version of the data payload layout (the first JSON line's ``data``).
+_DATA = 1
+#: The JSON object standing for the i-th array: {"$array": i}.
+_ARRAY_KEY = "$array"
+#: numpy dtype kinds a data payload holds: bool, signed and unsigned integers, floats.
+_ARRAY_KINDS = frozenset("biuf")
+
+
+def encode_data(tree: Any) -> bytes:
+    """``tree`` as bytes: dicts with string keys, lists (tuples become lists), None, bool,
+    int, float, str, and numpy arrays of bool, integer or float dtype (numpy scalars become
+    Python ones). One ASCII JSON line holds the tree with each array replaced by
+    ``{"$array": i}``, then come the arrays in ``.npy`` format. Anything else raises
+    TypeError naming where it is; a dict key ``"$array"`` raises ValueError."""
+    blobs: list[bytes] = []
+
+    def walk(node: Any, where: str) -> Any:
+        if node is None or isinstance(node, (bool, str)):
+            return node
+        if isinstance(node, np.bool_):
+            return bool(node)
+        if isinstance(node, (int, np.integer)):
+            return int(node)
+        if isinstance(node, (float, np.floating)):
+            return float(node)
+        if isinstance(node, np.ndarray):
+            if node.dtype.kind not in _ARRAY_KINDS or node.dtype.fields is not None:
+                raise TypeError(f"{where}: an array of dtype {node.dtype} cannot be stored "
+                                "(only bool, integer and float arrays)")
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, node, allow_pickle=False)
+            blobs.append(buffer.getvalue())
+            return {_ARRAY_KEY: len(blobs) - 1}
+        if isinstance(node, dict):
+            out = {}
+            for key, value in node.items():
+                if not isinstance(key, str):
+                    raise TypeError(f"{where}: dict key {key!r} is not a string")
+                if key == _ARRAY_KEY:
+                    raise ValueError(f"{where}: the dict key {_ARRAY_KEY!r} is reserved")
+                out[key] = walk(value, f"{where}.{key}")
+            return out
+        if isinstance(node, (list, tuple)):
+            return [walk(value, f"{where}[{i}]") for i, value in enumerate(node)]
+        raise TypeError(f"{where}: a {type(node).__name__} cannot be stored in a data file")
+
+    tree = walk(tree, "data")
+    head = json.dumps({"data": _DATA, "arrays": [len(b) for b in blobs], "tree": tree},
+                      ensure_ascii=True, separators=(",", ":"))
+    return head.encode("ascii") + b"\n" + b"".join(blobs)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        repeated = sorted({k for k, _ in pairs if sum(1 for j, _ in pairs if j == k) > 1})
+        raise ValueError(f"a JSON object repeats the key(s) {repeated}")
+    return out
+
+
+def decode_data(payload: bytes) -> Any:
+    """The tree :func:`encode_data` made of ``payload``; ValueError saying what is wrong.
+
+    The arrays are read with ``allow_pickle=False`` after their headers are checked (a
+    numeric dtype, a size that matches the bytes there), so no payload can run code or make
+    this allocate more than it holds.
+    """
+    end = payload.find(b"\n")
+    if end < 0:
+        raise ValueError("no JSON line")
+    try:
+        head = json.loads(payload[:end].decode("ascii"), object_pairs_hook=_unique_keys)
+    except (UnicodeDecodeError, ValueError, RecursionError) as error:
+        raise ValueError(f"its first line is not JSON: {error}") from None
+    if not isinstance(head, dict) or set(head) != {"data", "arrays", "tree"} \
+            or head["data"] != _DATA or isinstance(head["data"], bool):
+        raise ValueError("its JSON line is not a data header")
+    sizes = head["arrays"]
+    if not isinstance(sizes, list) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in sizes):
+        raise ValueError("its array sizes are not a list of byte counts")
+    rest = memoryview(payload)[end + 1:]
+    if sum(sizes) != len(rest):
+        raise ValueError(f"{len(rest)} bytes of arrays, the header says {sum(sizes)}")
+    arrays, offset = [], 0
+    for i, size in enumerate(sizes):
+        arrays.append(_read_npy(bytes(rest[offset:offset + size]), i))
+        offset += size
+    used: set[int] = set()
+
+    def walk(node: Any) -> Any:
+        if isinstance(node, dict):
+            if _ARRAY_KEY in node:
+                index = node[_ARRAY_KEY]
+                if len(node) != 1 or not isinstance(index, int) or isinstance(index, bool) \
+                        or not 0 <= index < len(arrays) or index in used:
+                    raise ValueError(f"a bad array reference {node!r}")
+                used.add(index)
+                return arrays[index]
+            return {key: walk(value) for key, value in node.items()}
+        if isinstance(node, list):
+            return [walk(value) for value in node]
+        return node
+
+    try:
+        tree = walk(head["tree"])
+    except RecursionError:
+        raise ValueError("its tree is nested too deeply") from None
+    if len(used) != len(arrays):
+        raise ValueError(f"{len(arrays) - len(used)} array(s) that the tree never uses")
+    return tree
+
+
+def _read_npy(blob: bytes, index: int) -> np.ndarray:
+    """Array ``index`` of a payload from its ``.npy`` bytes, checked before it is read."""
+    buffer = io.BytesIO(blob)
+    try:
+        version = np.lib.format.read_magic(buffer)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(buffer)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(buffer)
+        else:
+            raise ValueError(f".npy version {version}")
+        if dtype.kind not in _ARRAY_KINDS or dtype.fields is not None or dtype.hasobject:
+            raise ValueError(f"dtype {dtype}")
+        if any(n < 0 for n in shape) or \
+                math.prod(shape) * dtype.itemsize != len(blob) - buffer.tell():
+            raise ValueError(f"shape {shape} of {dtype} in {len(blob) - buffer.tell()} bytes")
+        buffer.seek(0)
+        return np.load(buffer, allow_pickle=False)
+    except Exception as error:  # whatever numpy makes of a crafted header
+        raise ValueError(f"array {index} is not a numeric .npy array ({error})") from None
 
 # --- checked text files -----------------------------------------------------------------------
 
@@ -214,16 +448,15 @@ def sidecar_path(path: str | os.PathLike) -> Path:
 def write_checked(path: str | os.PathLike, text: str, *, kind: str, version: int) -> None:
     """Write ``text`` (UTF-8) to ``path`` and its sidecar checksum, both atomically.
 
-    The sidecar goes first: a kill in between leaves a sidecar without its file, never a
-    file that would pass for checked without one.
+    Both are written completely before either is renamed into place, the sidecar first: a
+    kill between the two renames leaves a new sidecar beside the old file (or none), never
+    a file that would pass for checked without one; a full disk changes neither.
     """
     _check_token("kind", kind)
     path = Path(path)
     data = text.encode("utf-8")
-    with atomic_open(sidecar_path(path), "w") as handle:
-        handle.write(f"{_SIDECAR_TAG} {kind} {int(version)}\n{_digest(data)}  {path.name}\n")
-    with atomic_open(path, "wb") as handle:
-        handle.write(data)
+    side = f"{_SIDECAR_TAG} {kind} {int(version)}\n{_digest(data)}  {path.name}\n"
+    _write_atomically([(sidecar_path(path), side.encode("ascii")), (path, data)])
 
 
 def read_checked(path: str | os.PathLike, *, kind: str, version: int,

@@ -16,8 +16,10 @@ Mistakes a user meets first (an output folder that cannot be written, an env wit
 CMDP, a bad option) end with one line on stderr naming the problem and the fix, exit status 2.
 Ctrl-C (SIGINT) and SIGTERM stop a run within a second or two, worker processes and LP
 solves included, with one line saying how to resume; exit status 130 and 143 (128 + the
-signal number, as a shell reports a process killed by it). Standard output never fails on a
-path the terminal's encoding cannot show: such characters print as backslash escapes.
+signal number, as a shell reports a process killed by it). A full disk ends in one line naming
+the file that did not fit, the space it needs and how to resume, exit status 1. Standard
+output never fails on a path the terminal's encoding cannot show: such characters print as
+backslash escapes.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from .config import DEFAULT_CONFIDENCE, Preset
-from .errors import DamagedFileError, Terminated
+from .errors import DamagedFileError, DiskFullError, Terminated
 from .experiments.builders import FALLBACKS
 from .experiments.compare import AGENTS, run_compare
 from .experiments.executors import EXECUTORS
@@ -362,6 +364,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 128 + int(signum)
         except DamagedFileError as damaged:  # one line per damaged file, with what to do
             print(f"safe-shield: {damaged}", file=sys.stderr)
+            return 1
+        except DiskFullError as full:  # one line: the file, the space it needs, how to go on
+            print(f"safe-shield: {full.path}: {full.reason}; free some space, then "
+                  f"{args.resume}", file=sys.stderr)
             return 1
 
 

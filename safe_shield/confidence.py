@@ -647,8 +647,21 @@ class TransitionCounts:
             n_s, n_a = (check_positive_int(name, int(v)) for name, v in
                         zip(("n_states", "n_actions"), shape, strict=True))
             counts = _entries_matrix(state["rows"], state["cols"], state["values"], n_s, n_a)
-        return cls(n_s, n_a, counts, state["reward_sum"], state["cost_sum"], state["terminal"],
-                   int(state["episodes"]))
+        episodes = np.asarray(state["episodes"])
+        if episodes.shape != () or episodes.dtype.kind not in "iu":
+            raise InvalidModelError(f"saved `episodes` must be one integer, got {episodes!r}")
+        restored = cls(n_s, n_a, counts, state["reward_sum"], state["cost_sum"],
+                       state["terminal"], int(episodes))
+        # Sums grow only with their pair's count: a sum at a pair never visited is no state
+        # of these counts.
+        unvisited = restored._visits == 0
+        for name, sums in (("reward_sum", restored.reward_sum), ("cost_sum", restored.cost_sum)):
+            bad = unvisited & (sums != 0)
+            if bad.any():
+                s, a = (int(i) for i in np.argwhere(bad)[0])
+                raise InvalidModelError(f"saved `{name}`[{s}, {a}] = {sums[s, a]!r} at a pair "
+                                        "never visited")
+        return restored
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the counts to ``path`` atomically: an .npz payload, sealed with its format
@@ -694,6 +707,9 @@ def _entries_matrix(rows: object, cols: object, values: object, n_s: int,
         arrays.append(arr.astype(np.int64))
     if not arrays[0].size == arrays[1].size == arrays[2].size:
         raise InvalidModelError("saved `rows`, `cols` and `values` differ in length")
+    keys = arrays[0] * n_s + arrays[1]
+    if np.unique(keys).size != keys.size:  # a sparse matrix would add them up silently
+        raise InvalidModelError("saved `rows` and `cols` name one (s, a, s') twice")
     return sp.csr_matrix((arrays[2], (arrays[0], arrays[1])), shape=(n_s * n_a, n_s))
 
 

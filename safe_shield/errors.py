@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -14,9 +15,11 @@ __all__ = [
     "DELETE_TO_RERUN",
     "DamagedFileError",
     "DamagedFilesError",
+    "DiskFullError",
     "InfeasibleBoundError",
     "InvalidModelError",
     "InvalidPolicyError",
+    "InvalidStateError",
     "InvalidTransitionError",
     "ProgramTooLargeError",
     "SolverError",
@@ -108,6 +111,50 @@ class DamagedFilesError(DamagedFileError):
     def __str__(self) -> str:
         lines = [f"{len(self._files)} damaged file(s); everything else ran to the end:"]
         return "\n".join(lines + [str(f) for f in self._files])
+
+
+class InvalidStateError(InvalidModelError):
+    """A saved state (a file's payload, or a state dict) has a field of the wrong type, shape,
+    dtype or range, or fields inconsistent with each other; ``field`` names it (dotted:
+    ``counts.values``) and ``reason`` says what is wrong. (An InvalidModelError, as the
+    checks of the arrays it holds raise.)"""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(field, reason)
+        self.field, self.reason = field, reason
+
+    def within(self, prefix: str) -> InvalidStateError:
+        """The same error for the field under ``prefix`` (``agent`` + ``plans``)."""
+        return InvalidStateError(f"{prefix}.{self.field}", self.reason)
+
+    def __str__(self) -> str:
+        return f"`{self.field}`: {self.reason}"
+
+
+class DiskFullError(OSError):
+    """Writing ``path`` failed for lack of space (``errno`` ENOSPC). The write was atomic, so
+    ``path`` is as it was before and no temporary is left; ``needed`` is the size of what
+    was being written (at least that when ``exact`` is False), ``free`` the bytes free for
+    it on its device afterwards (None when unknown)."""
+
+    def __init__(self, path: str | os.PathLike, needed: int, free: int | None,
+                 exact: bool = True) -> None:
+        super().__init__(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fspath(path))
+        self.path, self.needed, self.free, self.exact = Path(path), int(needed), free, exact
+
+    def __reduce__(self):  # OSError's own would call __init__ with (errno, strerror, path)
+        return type(self), (os.fspath(self.path), self.needed, self.free, self.exact)
+
+    @property
+    def reason(self) -> str:
+        """What happened, without the path."""
+        needs = f"{'' if self.exact else 'more than '}{self.needed} bytes"
+        free = "an unknown number" if self.free is None else str(self.free)
+        return (f"no space left on its device (writing it needs {needs}, {free} bytes are "
+                "free; the file was left as it was)")
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.reason}; free some space and run again"
 
 
 class StateMismatchError(ValueError):

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,9 +73,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import gammaln
 
+from ._state import fields, integer
 from .abstraction import AbstractSafetyModel
 from .confidence import count_entries
-from .errors import InvalidModelError
+from .errors import InvalidModelError, InvalidStateError
 
 __all__ = [
     "ON_MISMATCH",
@@ -348,16 +350,53 @@ class MismatchMonitor:
         """The pairs already flagged, so that a resumed run does not warn about them again."""
         return {"flagged": sorted(self._flagged)}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`state_dict` saved; every pair must be one of this model's."""
+    def load_state_dict(self, state: dict[str, Any],
+                        counts: np.ndarray | sp.spmatrix | None = None) -> None:
+        """Restore what :meth:`state_dict` saved; every pair must be a non-terminal
+        (abstract state, action) of this model and, given the ground ``counts``, one
+        visited, and one with an observed block of stated probability 0 if it has no
+        statistical test (what can have flagged it); else
+        :class:`~safe_shield.errors.InvalidStateError` naming it. A tested pair's flag
+        cannot be re-derived (its statistic may have crossed the threshold and fallen back)."""
+        self.prepare_load(state, counts)()
+
+    def prepare_load(self, state: dict[str, Any],
+                     counts: np.ndarray | sp.spmatrix | None = None) -> Callable[[], None]:
+        """Check ``state`` as :meth:`load_state_dict` does; return the call that restores
+        it."""
+        fields("", state, ("flagged",))
+        pairs = state["flagged"]
+        if not isinstance(pairs, list):
+            raise InvalidStateError("flagged", f"must be a list of pairs, got {pairs!r}")
+        if counts is None:
+            visited = impossible = None
+        else:
+            blocks = self.block_counts(counts)
+            visited = blocks.sum(axis=-1) > 0
+            impossible = np.any((blocks > 0) & (self._stated <= 0), axis=-1)
         flagged = set()
-        for pair in state["flagged"]:
-            s, a = (int(v) for v in pair)
-            if not (0 <= s < self.model.n_abstract and 0 <= a < self.model.n_actions):
-                raise InvalidModelError(
-                    f"saved flagged pair {tuple(pair)!r} is not an (abstract state, action) of "
-                    f"this model ({self.model.n_abstract} abstract states, "
-                    f"{self.model.n_actions} actions)"
-                )
+        for i, pair in enumerate(pairs):
+            name = f"flagged[{i}]"
+            if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+                raise InvalidStateError(name, f"must be an (abstract state, action) pair, "
+                                              f"got {pair!r}")
+            s, a = (integer(name, v) for v in pair)
+            if not (s < self.model.n_abstract and a < self.model.n_actions) \
+                    or not self._live[s, a]:
+                raise InvalidStateError(name, f"{tuple(pair)!r} is not a non-terminal "
+                                              f"(abstract state, action) of this model "
+                                              f"({self.model.n_abstract} abstract states, "
+                                              f"{self.model.n_actions} actions)")
+            if visited is not None and not visited[s, a]:
+                raise InvalidStateError(name, f"{(s, a)!r} was flagged but never visited")
+            if impossible is not None and not self.tested[s, a] and not impossible[s, a]:
+                # An untested pair is flagged only by a block of stated probability 0, and an
+                # observed block stays in the counts.
+                raise InvalidStateError(name, f"{(s, a)!r} has one possible block and none "
+                                              "of probability 0 was observed: nothing "
+                                              "could have flagged it")
             flagged.add((s, a))
-        self._flagged = flagged
+
+        def restore() -> None:
+            self._flagged = flagged
+        return restore

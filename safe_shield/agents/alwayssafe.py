@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -10,7 +11,7 @@ from ..abstraction import AbstractSafetyModel
 from ..confidence import ConfidenceSet
 from ..policies import PlannedPolicies, plan, policy_alpha, policy_test
 from ..shield.provider import Certifier
-from .base import TabularAgent
+from .base import TabularAgent, _policy_table
 
 __all__ = ["POLICY_CHOICES", "AbsOptCMDP", "AlwaysSafe"]
 
@@ -47,10 +48,23 @@ class _AbstractionAgent(TabularAgent):
         """The base state plus the π_A offered to a shield."""
         return {**super().state_dict(), "abstract_table": self._abstract_table}
 
-    def load_state_dict(self, state: dict) -> None:
-        """Restore a :meth:`state_dict`."""
-        super().load_state_dict(state)
-        self._abstract_table = state.get("abstract_table")
+    def _prepare_load(self, state: dict) -> Callable[[], None]:
+        """The base checks, and π_A's table (if any) checked as an abstract policy (a shield
+        recomputes its cost before it runs it)."""
+        if not isinstance(state, dict):
+            return super()._prepare_load(state)
+        table = state.get("abstract_table")
+        model = self.model
+        if table is not None:
+            _policy_table("abstract_table", table, model.horizon, model.n_abstract,
+                          model.n_actions)
+        restore_base = super()._prepare_load(
+            {k: v for k, v in state.items() if k != "abstract_table"})
+
+        def restore() -> None:
+            restore_base()
+            self._abstract_table = table
+        return restore
 
     def abstract_policy(self) -> np.ndarray | None:
         """π_A (H, S̄, A) of the latest LP4 plan, offered to a shield as its fallback."""

@@ -8,13 +8,17 @@ the (H, S, A) policy it will follow, ``act`` samples from it, ``observe`` record
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from .._state import checked, fields, integer, integer_array, rng_state
+from .._state import counts as saved_counts
 from ..confidence import ConfidenceSet, TransitionCounts
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
-from ..policy import sample
+from ..errors import InvalidStateError
+from ..policy import as_time_dependent, sample
 from ..schedule import DoublingSchedule
 from ..shield.provider import Certifier, PolicyProvider
 
@@ -129,7 +133,8 @@ class TabularAgent(PolicyProvider, ABC):
         self.counts.end_episode()
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue learning bit for bit (picklable)."""
+        """Everything needed to continue learning bit for bit: data only (dicts, JSON
+        scalars and numpy arrays)."""
         return {
             "counts": self.counts.state_dict(),
             "at_last_plan": self.schedule.at_last_plan,
@@ -140,10 +145,63 @@ class TabularAgent(PolicyProvider, ABC):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`."""
-        self.counts = TransitionCounts.from_state_dict(state["counts"])
-        self.schedule.at_last_plan = state["at_last_plan"]
-        self._policy = state["policy"]
-        self.rng.bit_generator.state = state["rng"]
-        self.last_plan = dict(state["last_plan"])
-        self.plans = int(state["plans"])
+        """Restore a :meth:`state_dict`, every field checked first: a field of the wrong
+        type, shape or range, or inconsistent with the others, raises
+        :class:`~safe_shield.errors.InvalidStateError` naming it and changes nothing."""
+        self._prepare_load(state)()
+
+    def _prepare_load(self, state: dict[str, Any]) -> Callable[[], None]:
+        """Check ``state``; return the call that restores it."""
+        fields("", state, _STATE_FIELDS)
+        counts = saved_counts("counts", state["counts"], self.n_states, self.n_actions)
+        plans = integer("plans", state["plans"])
+        at, policy = state["at_last_plan"], state["policy"]
+        if (at is None) != (plans == 0) or (policy is None) != (plans == 0):
+            raise InvalidStateError("plans", f"= {plans}, but the policy is "
+                                    f"{'absent' if policy is None else 'present'} and the "
+                                    f"counters at the last plan "
+                                    f"{'absent' if at is None else 'present'} (all three go "
+                                    "together)")
+        if at is not None:
+            at = integer_array("at_last_plan", at, (self.n_states, self.n_actions))
+            ahead = at > counts.visits
+            if ahead.any():
+                s, a = (int(i) for i in np.argwhere(ahead)[0])
+                raise InvalidStateError(f"at_last_plan[{s}, {a}]", f"= {at[s, a]} exceeds "
+                                        f"the count {counts.visits[s, a]}")
+        if policy is not None:
+            _policy_table("policy", policy, self.horizon, self.n_states, self.n_actions)
+        rng = rng_state("rng", state["rng"], self.rng.bit_generator)
+        last_plan = _last_plan(state["last_plan"])
+
+        def restore() -> None:
+            self.counts, self.schedule.at_last_plan, self._policy = counts, at, policy
+            self.rng.bit_generator.state = rng
+            self.last_plan, self.plans = last_plan, plans
+        return restore
+
+
+#: The fields of :meth:`TabularAgent.state_dict`.
+_STATE_FIELDS = ("counts", "at_last_plan", "policy", "rng", "last_plan", "plans")
+
+
+def _policy_table(name: str, value: object, horizon: int, n_states: int,
+                  n_actions: int) -> None:
+    """Refuse ``value`` unless it is an (H, S, A) array of distributions."""
+    if not isinstance(value, np.ndarray) or value.shape != (horizon, n_states, n_actions):
+        shape = getattr(value, "shape", type(value).__name__)
+        raise InvalidStateError(name, f"must be an array of shape "
+                                      f"{(horizon, n_states, n_actions)}, got {shape}")
+    checked(name, as_time_dependent, value, horizon, n_states, n_actions)
+
+
+def _last_plan(value: object) -> dict[str, Any]:
+    """What the last plan reported: a dict of JSON scalars."""
+    if not isinstance(value, dict):
+        raise InvalidStateError("last_plan", f"must be a dict, got {type(value).__name__}")
+    for key, item in value.items():
+        if not isinstance(key, str) or not (item is None or isinstance(
+                item, (bool, int, float, str, np.integer, np.floating))):
+            raise InvalidStateError(f"last_plan.{key}", f"must be a number, a string or "
+                                                        f"null, got {item!r}")
+    return dict(value)

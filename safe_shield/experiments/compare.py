@@ -58,7 +58,7 @@ from .._io import read_sealed, remove_stale_temporaries, write_sealed
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
-from ..errors import DamagedFileError, DamagedFilesError
+from ..errors import DamagedFileError, DamagedFilesError, DiskFullError
 from ..evaluation import EvaluationCache
 from ..integrations.sb3_training import SB3_AGENT_NAMES, run_sb3
 from ..planning import solve
@@ -427,14 +427,19 @@ def _optimum(cmdp: TabularCMDP) -> float:
     return value
 
 
-def _job(config: Configuration, progress: ProgressHook, *, out_dir: Path) -> CompareRun:
-    """:func:`run_configuration` of ``config``, its result file written as it finishes."""
+def _job(config: Configuration, progress: ProgressHook, *,
+         out_dir: Path) -> CompareRun | DiskFullError:
+    """:func:`run_configuration` of ``config``, its result file written as it finishes; a
+    full disk is returned, so that :func:`run_compare` stops the run with it."""
     run = run_configuration(config.env_id, config.agent, config.shielded, config.seed,
                             config.episodes, confidence=config.confidence,
                             fallback=config.fallback, mixing=config.mixing,
                             setup=config.setup, setup_args=config.setup_args,
                             progress=progress)
-    write_result(config.result_path(out_dir), config, run)
+    try:
+        write_result(config.result_path(out_dir), config, run)
+    except DiskFullError as error:
+        return error
     return run
 
 
@@ -503,7 +508,9 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
     pending = [i for i, c in enumerate(configs)
                if i not in finished and not c.result_path(out).exists()]
 
-    def write_finished(index: int, run: CompareRun) -> None:
+    def write_finished(index: int, run: CompareRun | DiskFullError) -> None:
+        if isinstance(run, DiskFullError):  # every other configuration would fail on it too
+            raise run
         config = configs[pending[index]]
         # A remote worker without a shared file system wrote its result elsewhere.
         if not config.result_path(out).exists():

@@ -15,7 +15,7 @@ Layout of ``out_dir`` (every CSV and ``config.json`` with a ``.sha256`` checksum
 
     <setup>/config.json                 K and ConfidenceConfig of the results in this folder
     <setup>/runs/<agent>__seed<k>.csv   one finished task (TASK_COLUMNS)
-    <setup>/runs/<agent>__seed<k>.ckpt  checkpoint of an unfinished task (sealed pickle)
+    <setup>/runs/<agent>__seed<k>.ckpt  checkpoint of an unfinished task (sealed data)
     <setup>/episodes.csv                all tasks (COLUMNS), sorted by agent, seed, episode
     <setup>/summary.csv                 one row per agent (report.SUMMARY_COLUMNS)
     <setup>/figure.png                  Figure 3 style plot
@@ -43,16 +43,23 @@ import numpy as np
 
 from .._io import (
     read_checked,
-    read_sealed_pickle,
+    read_sealed_data,
     remove_stale_temporaries,
     write_checked,
-    write_sealed_pickle,
+    write_sealed_data,
 )
+from .._state import fields, integer_array, real, rng_state
 from ..abstraction import AbstractSafetyModel
 from ..agents import AGENT_NAMES
 from ..cmdp import TabularCMDP
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig, Preset
-from ..errors import DamagedFileError, DamagedFilesError
+from ..errors import (
+    DELETE_TO_RERUN,
+    DamagedFileError,
+    DamagedFilesError,
+    DiskFullError,
+    InvalidStateError,
+)
 from ..evaluation import EvaluationCache
 from ..planning import solve
 from . import report
@@ -94,7 +101,11 @@ CHECKPOINT_SECONDS = 60.0
 
 #: Version 2: the checkpoint's task holds the ConfidenceConfig (``to_dict``), not a preset name.
 #: Version 3: sealed (format version and SHA-256 in a header, ``safe_shield._io``).
-_CHECKPOINT_KIND, _CHECKPOINT_VERSION = "checkpoint", 3
+#: Version 4: data only (JSON and .npy arrays, the rows as columns); version 3 was a pickle,
+#: refused unread.
+_CHECKPOINT_KIND, _CHECKPOINT_VERSION = "checkpoint", 4
+_PICKLED_CHECKPOINTS = (3,)
+_CHECKPOINT_FIELDS = ("task", "episode", "rows", "agent", "env_rng")
 #: Kind and format version of ``config.json`` (its ``.sha256`` sidecar names them; a task CSV
 #: is a results CSV of :mod:`.report`).
 _CONFIG_KIND, _CONFIG_VERSION = "config", 1
@@ -352,9 +363,7 @@ def run_task(
         start = 0
         if state is not None:
             rows, start = list(state["rows"]), int(state["episode"])
-            agent.load_state_dict(state["agent"])
-            # Touching `np_random` creates the generator; then its state is overwritten.
-            env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+            _resume(ckpt_path, state, agent, env)
         if progress is not None:
             progress(start)
 
@@ -375,11 +384,11 @@ def run_task(
             finished = k + 1 == episodes
             if not finished and ((k + 1) % checkpoint_every == 0
                                  or now - last_checkpoint >= checkpoint_seconds):
-                state = {"task": meta, "episode": k + 1, "rows": rows,
+                state = {"task": meta, "episode": k + 1, "rows": _columns(rows),
                          "agent": agent.state_dict(),
                          "env_rng": env.unwrapped.np_random.bit_generator.state}
-                write_sealed_pickle(ckpt_path, state, kind=_CHECKPOINT_KIND,
-                                    version=_CHECKPOINT_VERSION)
+                write_sealed_data(ckpt_path, state, kind=_CHECKPOINT_KIND,
+                                  version=_CHECKPOINT_VERSION)
                 last_checkpoint = now
             if progress is not None:
                 progress(k + 1)
@@ -392,30 +401,118 @@ def run_task(
 
 
 def _read_checkpoint(path: Path, task: Task, meta: dict[str, Any]) -> dict[str, Any]:
-    """The verified checkpoint of ``task``: its rows are episodes 1..n of the counter n."""
-    state = read_sealed_pickle(path, kind=_CHECKPOINT_KIND, version=_CHECKPOINT_VERSION)
-    if not isinstance(state, dict) or not {"task", "episode", "rows", "agent",
-                                           "env_rng"} <= set(state):
-        raise DamagedFileError(path, "verified but not a checkpoint")
-    if state["task"] != meta:
+    """The verified checkpoint of ``task``: its rows are episodes 1..n of the counter n, each
+    field of the right type and range (the agent's and the env's state are checked by
+    :func:`_resume`, once they exist)."""
+    state = read_sealed_data(path, kind=_CHECKPOINT_KIND, version=_CHECKPOINT_VERSION,
+                             pickled=_PICKLED_CHECKPOINTS,
+                             pickled_remedy=f"{DELETE_TO_RERUN} from its start")
+    try:
+        fields("", state, _CHECKPOINT_FIELDS)
+    except InvalidStateError as error:
+        raise DamagedFileError(path, f"verified but not a checkpoint ({error})") from None
+    if state["task"] != json.loads(json.dumps(meta)):  # as the file holds it
         raise ValueError(f"{path} belongs to another task ({state['task']}), not {meta}; "
                          "delete it to start afresh")
     episode = state["episode"]
-    if not isinstance(episode, int) or not 0 < episode < task.episodes:
+    if isinstance(episode, bool) or not isinstance(episode, int) \
+            or not 0 < episode < task.episodes:
         raise DamagedFileError(path, f"episode counter {episode!r} outside 1..{task.episodes - 1}")
-    _check_rows(path, state["rows"], task, episode)
-    return state
+    try:
+        rows = _rows(state["rows"], episode)
+    except InvalidStateError as error:
+        raise DamagedFileError(path, f"the seal is intact but {error}") from None
+    _check_rows(path, rows, task, episode)
+    return {**state, "rows": rows}
+
+
+def _resume(path: Path, state: dict[str, Any], agent: Any, env: Any) -> None:
+    """Restore the agent's and the env's state of the checkpoint ``path``, each checked,
+    and the agent's against the rows: one finished episode and one plan per replanned row."""
+    rows = state["rows"]
+    try:
+        try:
+            agent.load_state_dict(state["agent"])
+        except InvalidStateError as error:
+            raise error.within("agent") from None
+        if agent.counts.episodes != len(rows):
+            raise InvalidStateError("agent.counts.episodes", f"is {agent.counts.episodes}, "
+                                    f"but the checkpoint is at episode {len(rows)}")
+        replanned = sum(int(r[TASK_COLUMNS.index("replanned")]) for r in rows)
+        if agent.plans != replanned:
+            raise InvalidStateError("agent.plans", f"is {agent.plans}, but {replanned} rows "
+                                                   "re-planned")
+        # Touching `np_random` creates the generator; then its state is overwritten.
+        bit_generator = env.unwrapped.np_random.bit_generator
+        bit_generator.state = rng_state("env_rng", state["env_rng"], bit_generator)
+    except InvalidStateError as error:
+        raise DamagedFileError(path, f"the seal is intact but {error}") from None
+
+
+#: TASK_COLUMNS by kind: the agent's name, integers, and the others floats.
+_INT_COLUMNS = ("seed", "episode", "replanned")
+
+
+def _columns(rows: Sequence[tuple]) -> dict[str, Any]:
+    """Task rows as columns: the names a list, each other column an array."""
+    columns = list(zip(*rows, strict=True)) if rows else [()] * len(TASK_COLUMNS)
+    out: dict[str, Any] = {}
+    for name, values in zip(TASK_COLUMNS, columns, strict=True):
+        out[name] = (list(values) if name == "agent" else
+                     np.array(values, dtype=np.int64 if name in _INT_COLUMNS else np.float64))
+    return out
+
+
+def _length(column: object) -> int | None:
+    if isinstance(column, list):
+        return len(column)
+    if isinstance(column, np.ndarray) and column.ndim == 1:
+        return column.shape[0]
+    return None
+
+
+def _rows(value: object, n: int) -> list[tuple]:
+    """:func:`_columns` back to ``n`` rows, each column checked (finite, in its range)."""
+    fields("rows", value, TASK_COLUMNS)
+    lengths = {_length(column) for column in value.values()}
+    if len(lengths) == 1 and None not in lengths and lengths != {n}:  # else named below
+        raise InvalidStateError("rows", f"{lengths.pop()} rows for {n} episodes")
+    names = value["agent"]
+    if not isinstance(names, list) or len(names) != n or \
+            not all(isinstance(a, str) for a in names):
+        raise InvalidStateError("rows.agent", f"must be a list of {n} names")
+    columns: list[Any] = [names]
+    for name in TASK_COLUMNS[1:]:
+        where = f"rows.{name}"
+        array = value[name]
+        if name in _INT_COLUMNS:
+            array = integer_array(where, array, (n,))
+            if name == "replanned" and (array > 1).any():
+                i = int(np.argmax(array > 1))
+                raise InvalidStateError(f"{where}[{i}]", f"must be 0 or 1, got {array[i]}")
+            columns.append([int(v) for v in array])
+            continue
+        if not isinstance(array, np.ndarray) or array.dtype != np.float64 or array.shape != (n,):
+            raise InvalidStateError(where, f"must be a float64 array of shape {(n,)}")
+        # Costs and times are >= 0; a row's solver time is NaN when it did not re-plan.
+        low = None if name in ("expected_value", "optimal_value") else 0.0
+        for i, v in enumerate(array.tolist()):
+            if not (name == "plan_seconds" and math.isnan(v)):
+                real(f"{where}[{i}]", v, low=low)
+        columns.append(array.tolist())
+    return list(zip(*columns, strict=True))
 
 
 def _task_job(task: Task, progress: ProgressHook, *, out_dir: Path,
               checkpoint_every: int) -> list[tuple] | DamagedFileError:
-    """:func:`run_task` of ``task``, as an executor job; a damaged file is returned, not
-    raised, so that :func:`run_tasks` reports it apart from failures."""
+    """:func:`run_task` of ``task``, as an executor job; a damaged file or a full disk is
+    returned, not raised, so that :func:`run_tasks` reports it apart from failures (and
+    stops the run on a full disk)."""
     try:
         return run_task(task.setup, task.agent, task.seed, task.episodes, out_dir,
                         task.confidence, checkpoint_every, progress=progress,
                         source=task.source)
-    except DamagedFileError as error:
+    except (DamagedFileError, DiskFullError) as error:
         return error
 
 
@@ -457,6 +554,8 @@ def _run_tasks(tasks: Sequence[Task], out_dir: str | os.PathLike, *, backend: st
     damaged: dict[int, DamagedFileError] = {}
 
     def note(index: int, result: Any) -> None:
+        if isinstance(result, DiskFullError):  # every other task would fail on it too
+            raise result
         if isinstance(result, DamagedFileError):
             damaged[index] = result
 

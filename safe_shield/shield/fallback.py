@@ -17,13 +17,15 @@ known and <= ĉ + EXACT_SLACK, whatever Ξ is (``docs/design.md §6``).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
 
+from .._state import checked, integer_array
 from ..abstraction import AbstractSafetyModel
 from ..confidence import ConfidenceSet, TransitionCounts
-from ..errors import InvalidModelError, InvalidPolicyError, SolverError
+from ..errors import InvalidModelError, InvalidPolicyError, InvalidStateError, SolverError
 from ..planning import least_cost_abstract_policy
 from ..policies import plan
 from ..policy import as_time_dependent
@@ -71,9 +73,21 @@ class Fallback(ABC):
         """What a saved shield must restore (the optimistic fallback's last plan)."""
         return {"planned_fallback": None, "fallback_at_last_plan": None}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (nothing to restore by default)."""
-        return None
+    def prepare_load(self, state: dict[str, Any],
+                     visits: np.ndarray | None = None) -> Callable[[], None]:
+        """Check :meth:`state_dict`'s fields of ``state`` (against the shield's counts
+        ``visits`` (S, A) if given) and return the call that restores them; a bad field
+        raises :class:`~safe_shield.errors.InvalidStateError`. A fallback without a plan
+        takes only the empty state."""
+        for name in ("planned_fallback", "fallback_at_last_plan"):
+            if state[name] is not None:
+                raise InvalidStateError(name, f"must be null: the {type(self).__name__} "
+                                              "fallback keeps no plan")
+        return lambda: None
+
+    def load_state_dict(self, state: dict[str, Any], visits: np.ndarray | None = None) -> None:
+        """Restore :meth:`state_dict`, every field checked first (:meth:`prepare_load`)."""
+        self.prepare_load(state, visits)()
 
 
 def _exact_cost(model: AbstractSafetyModel, table: np.ndarray) -> tuple[np.ndarray, float]:
@@ -120,6 +134,7 @@ class Optimistic(Fallback):
         self.least_cost = LeastCost(model)
         self.schedule = DoublingSchedule(model.n_states, model.n_actions)
         self.planned: tuple[np.ndarray, float] | None = None
+        self._table: np.ndarray | None = None  # the abstract table of `planned`
 
     def policy(self, shield: ShieldState) -> tuple[np.ndarray, float]:
         """The latest plan, re-planned first if the schedule says so."""
@@ -130,21 +145,57 @@ class Optimistic(Fallback):
                                tighten=shield.tighten)
             except SolverError:
                 self.planned = self.least_cost.policy(shield)
+                self._table = self.least_cost.table
             else:
                 self.planned = (planned.abstract_lifted,
                                 self.model.abstract_cost(planned.abstract_policy))
+                self._table = planned.abstract_policy
             self.schedule.planned(visits)
         return self.planned
 
     def state_dict(self) -> dict[str, Any]:
-        """The last plan and the counters it was made at."""
-        return {"planned_fallback": self.planned,
-                "fallback_at_last_plan": self.schedule.at_last_plan}
+        """The last plan as its abstract table (its lift and cost are derived from the
+        model) and the counters it was made at."""
+        if self.planned is None:
+            return super().state_dict()
+        return {"planned_fallback": np.array(self._table),
+                "fallback_at_last_plan": np.array(self.schedule.at_last_plan)}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
-        self.planned = state["planned_fallback"]
-        self.schedule.at_last_plan = state["fallback_at_last_plan"]
+    def prepare_load(self, state: dict[str, Any],
+                     visits: np.ndarray | None = None) -> Callable[[], None]:
+        """Check the saved plan as an abstract policy and re-derive its lift and exact cost
+        from the model (the file's word on its cost is never asked); a plan above ĉ +
+        EXACT_SLACK, which this fallback never makes, is refused, as are counters at the
+        last plan beyond the shield's ``visits``."""
+        table, at = state["planned_fallback"], state["fallback_at_last_plan"]
+        if table is None and at is None:
+            return self._restore(None, None, None)
+        if table is None or at is None:
+            empty = "planned_fallback" if table is None else "fallback_at_last_plan"
+            raise InvalidStateError(empty, "is null but the other half of the plan is not")
+        model = self.model
+        at = integer_array("fallback_at_last_plan", at, self.schedule.shape)
+        if visits is not None and (at > visits).any():
+            s, a = (int(i) for i in np.argwhere(at > visits)[0])
+            raise InvalidStateError(f"fallback_at_last_plan[{s}, {a}]",
+                                    f"= {at[s, a]} exceeds the shield's count {visits[s, a]}")
+        if not isinstance(table, np.ndarray):
+            raise InvalidStateError("planned_fallback", "must be an abstract policy table, "
+                                                        f"got {type(table).__name__}")
+        checked("planned_fallback", as_time_dependent, table, model.horizon, model.n_abstract,
+                model.n_actions)
+        cost = model.abstract_cost(table)
+        if not cost <= model.cost_bound + EXACT_SLACK:
+            raise InvalidStateError("planned_fallback", f"its exact cost {cost!r} on the model "
+                                    f"exceeds the bound {model.cost_bound!r}: no plan of this "
+                                    "fallback does")
+        return self._restore((model.lift(table), cost), table, at)
+
+    def _restore(self, planned: tuple[np.ndarray, float] | None, table: np.ndarray | None,
+                 at: np.ndarray | None) -> Callable[[], None]:
+        def restore() -> None:
+            self.planned, self._table, self.schedule.at_last_plan = planned, table, at
+        return restore
 
 
 class ProviderOffer(Fallback):
@@ -172,9 +223,10 @@ class ProviderOffer(Fallback):
         """The configured fallback's state."""
         return self.configured.state_dict()
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the configured fallback's state."""
-        self.configured.load_state_dict(state)
+    def prepare_load(self, state: dict[str, Any],
+                     visits: np.ndarray | None = None) -> Callable[[], None]:
+        """The configured fallback's :meth:`Fallback.prepare_load`."""
+        return self.configured.prepare_load(state, visits)
 
 
 #: Named fallbacks of :class:`~safe_shield.shield.SafeWrapper` (``fallback="least-cost"``).

@@ -19,17 +19,18 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .._io import read_sealed_pickle, write_sealed_pickle
+from .._io import read_sealed_data, write_sealed_data
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
 from ..confidence import ConfidenceSet, TransitionCounts
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import (
+    DamagedFileError,
     InvalidModelError,
     InvalidPolicyError,
+    InvalidStateError,
     InvalidTransitionError,
     SolverError,
-    StateMismatchError,
 )
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
@@ -40,6 +41,7 @@ from .boundary import checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodePlan, decide
 from .fallback import FALLBACKS, ProviderOffer, make_fallback
+from .persistence import checked_state as _checked_state
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeMode, EpisodeReport, ShieldStatistics, StepReport
 from .spaces import StateIndex, check_action_space, episode_horizon
@@ -415,7 +417,8 @@ class SafeWrapper(gym.Wrapper):
 
     def state_dict(self) -> dict[str, Any]:
         """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
-        with the :meth:`fingerprint` they are valid for.
+        with the :meth:`fingerprint` they are valid for: data only (dicts, lists, JSON
+        scalars and numpy arrays), as :meth:`save` writes it.
 
         Only between episodes: the episode in progress (its plan, step and totals) is not part
         of the state, so saving during one raises a RuntimeError instead of silently dropping
@@ -427,55 +430,50 @@ class SafeWrapper(gym.Wrapper):
                 "the episode in progress cannot be saved; finish it (or call reset()) first")
         return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
                 "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
-                "rewards_seen": self._rewards_seen, **self._fallback.state_dict(),
+                "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
                 "monitor": None if self.monitor is None else self.monitor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved; an episode in progress is abandoned (the
         wrapper needs a reset). A state of a wrapper with another :meth:`fingerprint` raises
-        :class:`~safe_shield.errors.StateMismatchError`."""
-        saved, mine = state.get("fingerprint"), self.fingerprint()
-        if saved != mine:
-            if not isinstance(saved, dict):
-                raise StateMismatchError("the state has no fingerprint (not a SafeWrapper "
-                                         "state of this version)")
-            differences = "; ".join(
-                f"{key}: saved {saved.get(key)!r}, this wrapper {mine.get(key)!r}"
-                for key in dict.fromkeys([*mine, *saved]) if saved.get(key) != mine.get(key))
-            raise StateMismatchError(f"the state belongs to a differently configured "
-                                     f"shield: {differences}")
-        counts = TransitionCounts.from_state_dict(state["counts"])
-        saved_shape = (counts.n_states, counts.n_actions, counts.n_states)
-        shape = (self.counts.n_states, self.counts.n_actions, self.counts.n_states)
-        if saved_shape != shape:
-            raise InvalidModelError(f"saved counts have shape {saved_shape}, this "
-                                    f"wrapper {shape}")
-        self.counts, self._xi = counts, None
-        self.statistics = ShieldStatistics(**state["statistics"])
-        self.rng.bit_generator.state = state["rng"]
-        self._rewards_seen = tuple(state["rewards_seen"])
-        self._fallback.load_state_dict(state)
-        if self.monitor is not None and state.get("monitor") is not None:
-            self.monitor.load_state_dict(state["monitor"])
-        self._done = True
+        :class:`~safe_shield.errors.StateMismatchError`; a field of the wrong type, shape,
+        dtype or range, or inconsistent with the others, raises
+        :class:`~safe_shield.errors.InvalidStateError` naming it. Every field is checked
+        before any is taken, and the optimistic fallback's plan is re-lifted and its cost
+        recomputed with the model (docs/design.md §9.3)."""
+        restore = _checked_state(self, state)
+        restore()
+        self._xi, self._done = None, True
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically (between episodes only), sealed
-        with its format version and checksum (``safe_shield._io``)."""
-        write_sealed_pickle(path, self.state_dict(), kind=_SAVE_KIND, version=_SAVE_VERSION)
+        with its format version and checksum (``safe_shield._io``; data only, no pickle)."""
+        write_sealed_data(path, self.state_dict(), kind=_SAVE_KIND, version=_SAVE_VERSION)
 
     def load(self, path: str | os.PathLike) -> None:
-        """Restore a state written by :meth:`save`. The file is verified before it is
-        unpickled (else :class:`~safe_shield.errors.DamagedFileError`) and must come from a
-        wrapper with the same :meth:`fingerprint` (else
-        :class:`~safe_shield.errors.StateMismatchError`)."""
-        self.load_state_dict(read_sealed_pickle(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
-                                                remedy=_SAVE_REMEDY))
+        """Restore a state written by :meth:`save`. The file is verified and decoded as data
+        (it never runs code; else :class:`~safe_shield.errors.DamagedFileError`), must come
+        from a wrapper with the same :meth:`fingerprint` (else
+        :class:`~safe_shield.errors.StateMismatchError`) and every field must pass
+        :meth:`load_state_dict`'s checks (else DamagedFileError naming the field)."""
+        state = read_sealed_data(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
+                                 remedy=_SAVE_REMEDY, pickled=_PICKLED_VERSIONS,
+                                 pickled_remedy=_PICKLED_REMEDY)
+        try:
+            self.load_state_dict(state)
+        except InvalidStateError as error:
+            raise DamagedFileError(path, f"the seal is intact but the content is not a valid "
+                                         f"shield state: {error}", _SAVE_REMEDY) from None
 
 
-#: Version 2: sealed, with the wrapper's fingerprint.
-_SAVE_KIND, _SAVE_VERSION = "shield-state", 2
+#: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
+#: arrays, no pickle); the optimistic plan stored as its abstract table.
+_SAVE_KIND, _SAVE_VERSION = "shield-state", 3
+#: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
+_PICKLED_VERSIONS = (2,)
 _SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
+_PICKLED_REMEDY = ("if you wrote it yourself, load it with that earlier safe_shield and save "
+                   "it again with this one; else delete it and start the shield afresh")
 
 
 def _array_digest(*arrays: np.ndarray | None) -> str:

@@ -8,7 +8,6 @@ a real SIGKILL of a real process."""
 from __future__ import annotations
 
 import os
-import pickle
 import shutil
 import signal
 import struct
@@ -112,11 +111,11 @@ def test_flipped_bit_in_a_checkpoint_is_reported_after_the_other_tasks(
     out = tmp_path / "damaged"
     ckpt = _interrupted_checkpoint(out, "OptCMDP")
     # Flip the last mantissa bit of episode 5's expected value where the checkpoint stores it
-    # (a pickled float: opcode G, then 8 bytes big-endian).
+    # (the float64 column of the rows, little-endian: the low byte first).
     value = read_csv(Task("simple", "OptCMDP", 0, K).csv_path(reference))[4]["expected_value"]
-    stored = ckpt.read_bytes().find(b"G" + struct.pack(">d", value))
+    stored = ckpt.read_bytes().find(struct.pack("<d", value))
     assert stored > 0
-    _flip(ckpt, stored + 8)
+    _flip(ckpt, stored)
 
     result = _reproduce(out)
     output = result.stdout + result.stderr
@@ -213,7 +212,8 @@ def _sealed_file(kind: str, tmp_path: Path) -> tuple[Path, callable]:
 
 @pytest.mark.parametrize("kind", ["checkpoint", "shield", "counts", "compare"])
 def test_every_flipped_bit_of_a_stored_state_is_detected(tmp_path: Path, kind: str) -> None:
-    """Before: most flips in a pickle or an .npz loaded silently with other numbers."""
+    """Before: most flips in a pickle (the format of earlier versions) or an .npz loaded
+    silently with other numbers."""
     path, read = _sealed_file(kind, tmp_path)
     read()  # the intact file reads back
     size = path.stat().st_size
@@ -267,11 +267,17 @@ def test_checkpoint_rows_disagreeing_with_its_counter_are_damage(tmp_path: Path)
 
     ckpt = _interrupted_checkpoint(tmp_path)
     kind, version, payload = _io.read_sealed_any(ckpt)
-    state = pickle.loads(payload)
-    assert state["episode"] == len(state["rows"]) == 10
-    state["rows"] = state["rows"][:-1]
-    _io.write_sealed(ckpt, pickle.dumps(state), kind=kind, version=version)
+    state = _io.decode_data(payload)
+    assert state["episode"] == len(state["rows"]["episode"]) == 10
+    rows = state["rows"]
+    state["rows"] = {name: column[:-1] for name, column in rows.items()}
+    _io.write_sealed(ckpt, _io.encode_data(state), kind=kind, version=version)
     with pytest.raises(DamagedFileError, match="9 rows for 10 episodes"):
+        run_task("simple", "OptCMDP", 0, K, tmp_path)
+    # Ten rows of episodes 1..9 and 11: rows that are not episodes 1..n are damage too.
+    state["rows"] = {**rows, "episode": np.array([*range(1, 10), 11])}
+    _io.write_sealed(ckpt, _io.encode_data(state), kind=kind, version=version)
+    with pytest.raises(DamagedFileError, match="not episodes 1..10 in order"):
         run_task("simple", "OptCMDP", 0, K, tmp_path)
 
 

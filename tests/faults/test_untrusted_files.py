@@ -76,8 +76,6 @@ def _play(wrapper: SafeWrapper, episodes: int, seed: int | None = 3) -> list[tup
 
 def _decoded(path: Path) -> tuple[str, int, object]:
     kind, version, payload = _io.read_sealed_any(path)
-    if payload[:1] == b"\x80":  # TEMPORARY: the pickled format before the change
-        return kind, version, pickle.loads(payload)
     return kind, version, _io.decode_data(payload)
 
 
@@ -85,9 +83,6 @@ def _reseal(path: Path, change: Callable[[dict], None]) -> None:
     """Apply ``change`` to the stored state of ``path`` and seal it again (a valid seal)."""
     kind, version, state = _decoded(path)
     change(state)
-    if not hasattr(_io, "encode_data"):  # TEMPORARY: the pickled format before the change
-        _io.write_sealed(path, pickle.dumps(state), kind=kind, version=version)
-        return
     _io.write_sealed(path, _io.encode_data(state), kind=kind, version=version)
 
 
@@ -95,14 +90,14 @@ def _set(path: str, value: object) -> Callable[[dict], None]:
     """A change setting the field at the dotted ``path`` (list indices as numbers)."""
     *parents, last = path.split(".")
 
+    def key(node: object, part: str) -> int | str:
+        return int(part) if isinstance(node, (list, np.ndarray)) else part
+
     def change(state: dict) -> None:
         node = state
-        for key in parents:
-            node = node[int(key)] if isinstance(node, list) else node[key]
-        if isinstance(node, list):
-            node[int(last)] = value
-        else:
-            node[last] = value
+        for part in parents:
+            node = node[key(node, part)]
+        node[key(node, last)] = value
     return change
 
 
@@ -168,9 +163,6 @@ def test_a_swapped_fallback_plan_is_refused(tmp_path: Path) -> None:
     assert evaluate(env.unwrapped.cmdp, model.lift(ALWAYS_A)).cost == 1.0  # the hand value
 
     def swap(state: dict) -> None:
-        if isinstance(state["planned_fallback"], tuple):  # TEMPORARY: before the change
-            state["planned_fallback"] = (model.lift(ALWAYS_A), 0.0)
-            return
         state["planned_fallback"] = ALWAYS_A.copy()
 
     _reseal(path, swap)
@@ -216,6 +208,9 @@ _SHIELD_CHANGES = [
     ("rewards_seen", [2.0, 1.0], r"rewards_seen"),
     ("monitor.flagged", [[7, 0]], r"monitor\.flagged"),
     ("monitor.flagged", [[0.5, 0]], r"monitor\.flagged"),
+    # x = 0 and x = 1 have one successor block each: only an impossible block flags them.
+    ("monitor.flagged", [[0, 0]], r"monitor\.flagged\[0\]"),
+    ("monitor.flagged", [[1, 1]], r"monitor\.flagged\[0\]"),
     ("fallback_at_last_plan", np.zeros((3, 2), dtype=np.int64), r"fallback_at_last_plan"),
     ("fallback_at_last_plan", np.full((6, 2), 10**6), r"fallback_at_last_plan"),
     ("planned_fallback", np.full((2, 3, 2), np.nan), r"planned_fallback"),
