@@ -150,15 +150,13 @@ def _size(name: str) -> int:
 def _write_atomically(files: Sequence[tuple[Path, bytes]]) -> None:
     """Write each (path, data) to a temporary, fsync them all, then rename them in order.
 
-    Nothing is renamed before every temporary is complete, so a full disk (ENOSPC, raised as
-    :class:`~safe_shield.errors.DiskFullError` naming the file that did not fit) leaves every
-    target as it was and no temporary behind.
+    Nothing is renamed before every temporary is complete, so a full disk (ENOSPC) leaves
+    every target as it was and no temporary behind: it raises
+    :class:`~safe_shield.errors.DiskFullError` naming the last file, with the bytes of all.
     """
     made: list[tuple[str, Path]] = []
-    current = files[0][0]
     try:
         for path, data in files:
-            current = path
             fd, tmp = _temporary(path)
             made.append((tmp, path))
             with os.fdopen(fd, "wb") as handle:
@@ -166,14 +164,14 @@ def _write_atomically(files: Sequence[tuple[Path, bytes]]) -> None:
                 handle.flush()
                 os.fsync(handle.fileno())
         for tmp, path in made:
-            current = path
             _publish(tmp, path)
     except BaseException as error:
         for tmp, _ in made:
             Path(tmp).unlink(missing_ok=True)
-        if _is_full(error):
-            needed = next(len(data) for path, data in files if path == current)
-            raise DiskFullError(current, needed, _free_bytes(current.parent)) from None
+        if _is_full(error):  # the last file is the one a reader asks for (a sidecar's)
+            target = files[-1][0]
+            raise DiskFullError(target, sum(len(data) for _, data in files),
+                                _free_bytes(target.parent)) from None
         raise
 
 

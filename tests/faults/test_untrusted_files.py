@@ -424,6 +424,36 @@ def test_a_full_disk_in_reproduce_is_one_line_and_the_same_command_resumes(
         reference / "simple" / "episodes.csv").read_bytes()
 
 
+def test_a_full_disk_in_any_atomic_write(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sealed file, a checked file with its sidecar and a streamed write (a figure): each
+    full disk is a DiskFullError naming the file, the old content stays, no temporary is
+    left; the error survives the trip back from a worker process (pickling)."""
+    from safe_shield.errors import DiskFullError
+
+    sealed, text, figure = tmp_path / "a.save", tmp_path / "b.csv", tmp_path / "c.png"
+    _io.write_sealed(sealed, b"old", kind="k", version=1)
+    _io.write_checked(text, "old\n", kind="k", version=1)
+    figure.write_bytes(b"old")
+    before = {p: p.read_bytes() for p in tmp_path.iterdir()}
+    _full_disk(monkeypatch, lambda target: True)
+    with pytest.raises(DiskFullError) as info:
+        _io.write_sealed(sealed, b"x" * 1000, kind="k", version=1)
+    assert info.value.path == sealed and info.value.exact
+    # The header line (magic, layout, kind, version, size, 64 hex digits, newline), then 1000.
+    assert info.value.needed == len(b"safe-shield-sealed 1 k 1 1000 ") + 64 + 1 + 1000
+    with pytest.raises(DiskFullError) as info:
+        _io.write_checked(text, "new text\n", kind="k", version=1)
+    assert info.value.path == text and info.value.needed > len("new text\n")
+    with pytest.raises(DiskFullError) as info:
+        with _io.atomic_open(figure, "wb") as handle:
+            handle.write(b"y" * 5000)
+    assert info.value.path == figure and not info.value.exact
+    assert "more than 5000 bytes" in str(info.value)
+    assert {p: p.read_bytes() for p in tmp_path.iterdir()} == before
+    copy = pickle.loads(pickle.dumps(info.value))
+    assert (type(copy), str(copy), copy.errno) == (DiskFullError, str(info.value), errno.ENOSPC)
+
+
 def _user_namespaces() -> bool:
     try:
         done = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "true"],
