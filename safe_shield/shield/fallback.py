@@ -163,8 +163,8 @@ class Optimistic(Fallback):
     def prepare_load(self, state: dict[str, Any],
                      visits: np.ndarray | None = None) -> Callable[[], None]:
         """Check the saved plan as an abstract policy and re-derive its lift and exact cost
-        from the model (the file's word on its cost is never asked); a plan above ĉ +
-        EXACT_SLACK, which this fallback never makes, is refused, as are counters at the
+        from the model (the file's word on its cost is never asked); a plan above ĉ + the
+        cost slack, which this fallback never makes, is refused, as are counters at the
         last plan beyond the shield's ``visits``."""
         table, at = state["planned_fallback"], state["fallback_at_last_plan"]
         if table is None and at is None:
@@ -184,7 +184,7 @@ class Optimistic(Fallback):
         checked("planned_fallback", as_time_dependent, table, model.horizon, model.n_abstract,
                 model.n_actions)
         cost = model.abstract_cost(table)
-        if not cost <= model.cost_bound + EXACT_SLACK:
+        if not cost <= model.cost_bound + model.cost_slack:
             raise InvalidStateError("planned_fallback", f"its exact cost {cost!r} on the model "
                                     f"exceeds the bound {model.cost_bound!r}: no plan of this "
                                     "fallback does")
