@@ -30,9 +30,9 @@ martingales Π_i q(X_i)/p(X_i)), so Ville's maximal inequality gives
 P(∃ n ≥ 1: Λ_n ≥ 1/α) ≤ α for every α ∈ (0, 1) — uniformly over all n, so the monitor may be
 checked after every episode, forever, at times chosen by the data (J. Ville, *Étude critique
 de la notion de collectif*, 1939; H. Robbins, "Statistical methods related to the law of the
-iterated logarithm", Ann. Math. Statist. 41, 1970). The monitor tests the M pairs (s̄, a) with
-s̄ non-terminal and k >= 2 at level α = significance / M each; a union bound over the M pairs
-gives P(any false alarm, ever) <= significance. The flag rule in closed form:
+iterated logarithm", Ann. Math. Statist. 41, 1970). Each tested pair (s̄, a), s̄ non-terminal
+with k >= 2, is one of the M tests below, each at level α = significance / M; a union bound
+over the M tests gives P(any false alarm, ever) <= significance. The flag rule in closed form:
 
     log Λ_n >= log(M / significance)
     ⇔  n·KL(p̂_n ‖ p) >= log(M / significance) + R(N)
@@ -55,58 +55,151 @@ stated model, so flagging it costs no false-alarm probability); it is reported w
 ``statistic`` = inf, ``threshold`` = 0 and the blocks in ``impossible``. Terminal abstract
 states are skipped: their rows are self-loops by definition.
 
+**The costs C̄.** ``costs[s, a]`` is an *expected* cost (docs/design.md §1), so the env may
+report a random cost whose conditional mean, given the past, is C(s, a) = C̄(φ(s), a) (Def. 3.1)
+and which lies in [0, ``max_cost``] (the shield's cost range, by default (0, max C̄)). Two
+rules, fed by :meth:`MismatchMonitor.observe_step`:
+
+- *at once*: a reported cost above the largest the model allows at the pair — ``max_cost``,
+  or 0 where C̄ = 0 (a cost >= 0 with mean 0 is 0 surely) — is certain evidence; an excess of
+  at most EXACT_SLACK / H is rounding (it moves no expected cost by more than EXACT_SLACK);
+- *the mean*, for live pairs with 0 < C̄ < ``max_cost``: one-sided, since a cost below C̄ only
+  makes every guarantee conservative (costs enter the certificate and π_A's cost as upper
+  bounds). For a bet λ in [0, 1/C̄], W_n(λ) = Π_i (1 + λ(X_i − C̄)) is a non-negative
+  supermartingale whenever the costs X_i are >= 0 with conditional mean <= C̄ (no upper
+  bound on X is needed); the monitor averages the bets λ_g = f_g / C̄ for the fractions f_g
+  of :data:`COST_BETS` and flags when log of the average reaches log(M / significance), by
+  Ville's inequality again (the betting martingales of R. Waudby-Smith, A. Ramdas,
+  "Estimating means of bounded random variables by betting", JRSS B 86(1), 2024).
+  :class:`CostMismatch` reports that log as ``statistic``.
+
+**The start distribution.** μ̄ is a claim, and so is ``initial`` when the shield is given one.
+The start states (:meth:`MismatchMonitor.observe_start`) are i.i.d. draws of the env's start
+distribution, so their blocks are tested against μ̄ with the KT mixture above (one test,
+when μ̄ allows >= 2 blocks), and, with ``initial``, the ground starts inside each block b are
+tested against initial(·|b) = initial restricted to φ⁻¹(b), renormalised (one test per block
+allowing >= 2 ground starts): the starts that fall in b are i.i.d. draws of initial(·|b),
+by the same stack-of-samples argument. A start that the model gives probability 0 is certain
+evidence. Starts must be random draws: a shield reset with one seed every time sees one start
+over and over, which contradicts any μ̄ with two possible blocks (rightly: those starts are
+not distributed as μ̄, and the guarantee is an expectation over μ̄).
+
+**The false-alarm budget.** M counts every test: the transition pairs, the cost pairs and
+the start tests (:attr:`MismatchMonitor.n_tests`); each gets significance / M, the union bound
+over all M gives P(any false alarm over the whole run) <= significance. Certain evidence costs
+nothing.
+
+**After detection** (``on_mismatch``): the guarantee rests on the model, so a contradicted
+model voids it. ``"stop"`` (the default) warns and makes :meth:`MismatchMonitor.guard` raise
+:class:`ModelMismatchError` from then on (the shield calls it at every reset); ``"raise"``
+also raises from the :meth:`MismatchMonitor.check` that finds it; ``"warn"`` only warns, once
+per contradiction, and the run goes on without a guarantee.
+
 What the monitor cannot see: a φ that is not cost-model-irrelevant for the true model while
-the block probabilities averaged over the visited ground states still match P̄, and wrong
-abstract costs C̄. Stated rows are renormalised to sum to exactly 1 (they are validated to
-within PROBABILITY_ATOL), so that Λ_n is an exact martingale.
+the block probabilities (and mean costs) averaged over the visited ground states still match
+the model, and costs below C̄. Stated rows are renormalised to sum to exactly 1 (they are
+validated to within PROBABILITY_ATOL), so that Λ_n is an exact martingale.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.special import gammaln
+from scipy.special import gammaln, logsumexp
 
+from ._validation import as_array, check_distributions, normalised
 from .abstraction import AbstractSafetyModel
 from .confidence import count_entries
 from .errors import InvalidModelError
+from .tolerances import EXACT_SLACK, PROBABILITY_ATOL
 
 __all__ = [
+    "COST_BETS",
     "ON_MISMATCH",
+    "CostMismatch",
     "MismatchMonitor",
     "ModelMismatch",
     "ModelMismatchError",
     "ModelMismatchWarning",
+    "StartMismatch",
     "kl_statistic",
     "mixture_log_ratio",
 ]
 
-#: Accepted values of ``MismatchMonitor(on_mismatch=...)``.
-ON_MISMATCH = ("warn", "raise")
+#: Accepted values of ``MismatchMonitor(on_mismatch=...)``; the first is the default.
+ON_MISMATCH = ("stop", "warn", "raise")
+
+#: The fractions f of the largest bet 1/C̄ that the cost test averages (module docstring):
+#: halving steps, so that some bet is within a factor 2 of the growth-optimal one for a mean
+#: excess down to about C̄/256 of the spread; a fraction < 1 keeps every factor >= 1 − f > 0.
+COST_BETS = tuple(2.0 ** -g for g in range(1, 9))
 
 #: The Krichevsky–Trofimov prior weight of each block in the stated row's support.
 _PRIOR = 0.5
 
+#: What to do once the model is contradicted, for the messages.
+_REMEDY = ("correct the model where it is contradicted (P̄, C̄, μ̄ or `initial=`), e.g. rebuild "
+           "it from the env's true table with AbstractSafetyModel.from_cmdp, and start a new "
+           "shield with it; or construct the SafeWrapper with monitor=\"warn\" to go on "
+           "without any guarantee")
+
 
 class ModelMismatchWarning(UserWarning):
-    """The shield's observed transitions contradict the stated abstract model P̄."""
+    """The shield's observations contradict the stated abstract model (P̄, C̄ or the start)."""
 
 
 class ModelMismatchError(InvalidModelError):
-    """Raised in ``on_mismatch="raise"`` mode; ``mismatches`` lists the flagged pairs."""
+    """The stated model is contradicted; ``mismatches`` lists what contradicts it
+    (:class:`ModelMismatch`, :class:`CostMismatch`, :class:`StartMismatch`)."""
 
-    def __init__(self, message: str, mismatches: tuple[ModelMismatch, ...] = ()) -> None:
+    def __init__(self, message: str, mismatches: tuple[Any, ...] = ()) -> None:
         super().__init__(message)
         self.mismatches = mismatches
 
 
+def _table(values: np.ndarray, shown: np.ndarray, fmt: str) -> str:
+    return "{" + ", ".join(f"{int(b)}: {values[b]:{fmt}}" for b in shown) + "}"
+
+
+class _Persisted:
+    """Plain-data round trip of a frozen mismatch record (numpy arrays, numbers, lists)."""
+
+    kind: ClassVar[str]
+    _arrays: ClassVar[tuple[str, ...]] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as plain data, ``kind`` included."""
+        data: dict[str, Any] = {"kind": self.kind}
+        for f in fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            data[f.name] = list(value) if isinstance(value, tuple) else value
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Any:
+        """The record :meth:`to_dict` wrote."""
+        values = {}
+        for f in fields(cls):  # type: ignore[arg-type]
+            value = data[f.name]
+            if f.name in cls._arrays:
+                value = np.array(value)
+                value.setflags(write=False)
+            elif isinstance(value, list):
+                value = tuple(value)
+            values[f.name] = value
+        return cls(**values)
+
+    def __str__(self) -> str:
+        return self.message()  # type: ignore[attr-defined]
+
+
 @dataclass(frozen=True, eq=False)
-class ModelMismatch:
+class ModelMismatch(_Persisted):
     """One abstract pair (s̄, a) whose observed successor blocks contradict P̄(·|s̄, a).
 
     ``counts`` (S̄,) are N(s̄, a, ·), ``observed`` their frequencies N/n, ``stated`` the row
@@ -114,6 +207,9 @@ class ModelMismatch:
     it had to reach (module docstring); ``impossible`` lists observed blocks that P̄ gives
     probability 0 (then ``statistic`` = inf, ``threshold`` = 0).
     """
+
+    kind: ClassVar[str] = "transition"
+    _arrays: ClassVar[tuple[str, ...]] = ("counts", "observed", "stated")
 
     abstract_state: int
     action: int
@@ -131,18 +227,20 @@ class ModelMismatch:
         """(s̄, a)."""
         return self.abstract_state, self.action
 
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """What was contradicted: ("transition", s̄, a)."""
+        return self.kind, self.abstract_state, self.action
+
     def message(self) -> str:
         """A one-paragraph description naming the pair, both distributions and the counts."""
         shown = np.flatnonzero((self.stated > 0) | (self.counts > 0))
-
-        def table(values: np.ndarray, fmt: str) -> str:
-            return "{" + ", ".join(f"{int(b)}: {values[b]:{fmt}}" for b in shown) + "}"
-
         head = (
             f"abstract model mismatch at abstract state {self.abstract_state}, action "
             f"{self.action}: after {self.visits} visits the successor blocks were observed "
-            f"with frequencies {table(self.observed, '.4g')} (counts {table(self.counts, 'd')}) "
-            f"but the model states P̄ = {table(self.stated, '.4g')}"
+            f"with frequencies {_table(self.observed, shown, '.4g')} (counts "
+            f"{_table(self.counts, shown, 'd')}) but the model states P̄ = "
+            f"{_table(self.stated, shown, '.4g')}"
         )
         if self.impossible:
             return (f"{head}; block(s) {list(self.impossible)} were observed but have stated "
@@ -150,8 +248,113 @@ class ModelMismatch:
         return (f"{head}; n·KL = {self.statistic:.4g} >= threshold {self.threshold:.4g} "
                 f"(false-alarm probability <= {self.significance:g} over the whole run)")
 
-    def __str__(self) -> str:
-        return self.message()
+
+@dataclass(frozen=True, eq=False)
+class CostMismatch(_Persisted):
+    """One abstract pair (s̄, a) whose reported costs contradict C̄(s̄, a).
+
+    ``visits``, ``mean`` and ``largest`` summarise the costs the env reported there, ``stated``
+    is C̄(s̄, a) and ``limit`` the largest per-step cost the model allows there (0 where
+    C̄ = 0, else the monitor's ``max_cost``). ``offending`` is (ground state, cost) of the
+    first cost above ``limit`` (then ``statistic`` = inf, ``threshold`` = 0), else None and
+    ``statistic`` is the log of the averaged betting wealth, ``threshold`` log(M/significance).
+    """
+
+    kind: ClassVar[str] = "cost"
+
+    abstract_state: int
+    action: int
+    visits: int
+    mean: float
+    largest: float
+    stated: float
+    limit: float
+    statistic: float
+    threshold: float
+    significance: float
+    offending: tuple[int, float] | None = None
+
+    @property
+    def pair(self) -> tuple[int, int]:
+        """(s̄, a)."""
+        return self.abstract_state, self.action
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """What was contradicted: ("cost", s̄, a)."""
+        return self.kind, self.abstract_state, self.action
+
+    def message(self) -> str:
+        """A one-paragraph description naming the pair, the stated and the reported costs."""
+        head = f"cost model mismatch at abstract state {self.abstract_state}, action {self.action}"
+        if self.offending is not None:
+            state, cost = self.offending
+            why = ("C̄ = 0, and a cost >= 0 with mean 0 is 0 every time" if self.limit == 0
+                   else f"C̄ = {self.stated:.4g}, every per-step cost in [0, {self.limit:g}], "
+                   "the shield's cost range")
+            return (f"{head}: the env reported cost {cost:.6g} from ground state {int(state)}, "
+                    f"but the model allows at most {self.limit:g} per step there ({why}); "
+                    f"after {self.visits} visits the mean reported cost is {self.mean:.4g}")
+        return (f"{head}: after {self.visits} visits the mean reported cost {self.mean:.4g} "
+                f"exceeds the stated C̄ = {self.stated:.4g} (largest reported "
+                f"{self.largest:.4g}); log betting wealth {self.statistic:.4g} >= threshold "
+                f"{self.threshold:.4g} (false-alarm probability <= {self.significance:g} over "
+                "the whole run)")
+
+
+@dataclass(frozen=True, eq=False)
+class StartMismatch(_Persisted):
+    """Observed start states that contradict the stated start distribution.
+
+    ``abstract_state`` None: the start blocks against μ̄ (``counts``, ``observed``,
+    ``stated`` over S̄). An abstract state b: the ground starts inside b against ``initial``
+    conditioned on b (arrays over S, zero outside b). ``statistic`` is log Λ_n, ``threshold``
+    log(M/significance); ``impossible`` lists observed entries of stated probability 0 (then
+    ``statistic`` = inf, ``threshold`` = 0).
+    """
+
+    kind: ClassVar[str] = "start"
+    _arrays: ClassVar[tuple[str, ...]] = ("counts", "observed", "stated")
+
+    abstract_state: int | None
+    starts: int
+    counts: np.ndarray
+    observed: np.ndarray
+    stated: np.ndarray
+    statistic: float
+    threshold: float
+    significance: float
+    impossible: tuple[int, ...] = ()
+
+    @property
+    def key(self) -> tuple[str, int]:
+        """What was contradicted: ("start", -1) for μ̄, ("start", b) inside block b."""
+        return self.kind, -1 if self.abstract_state is None else self.abstract_state
+
+    def message(self) -> str:
+        """A one-paragraph description naming both distributions and the counts."""
+        shown = np.flatnonzero((self.stated > 0) | (self.counts > 0))
+        observed = (f"with frequencies {_table(self.observed, shown, '.4g')} (counts "
+                    f"{_table(self.counts, shown, 'd')})")
+        if self.abstract_state is None:
+            what = "abstract state(s)"
+            head = (f"start distribution mismatch: after {self.starts} starts the start "
+                    f"blocks (abstract states) were observed {observed} but the model states "
+                    f"μ̄ = {_table(self.stated, shown, '.4g')}")
+        else:
+            what, b = "ground state(s)", self.abstract_state
+            head = (f"start distribution mismatch inside abstract state {b}: after "
+                    f"{self.starts} starts there the ground start states were observed "
+                    f"{observed} but `initial` gives them {_table(self.stated, shown, '.4g')} "
+                    f"(conditional on abstract state {b})")
+        if self.impossible:
+            return (f"{head}; {what} {list(self.impossible)} were observed but have stated "
+                    "probability 0")
+        return (f"{head}; log Λ = {self.statistic:.4g} >= threshold {self.threshold:.4g} "
+                f"(false-alarm probability <= {self.significance:g} over the whole run)")
+
+
+_RECORDS = {kind.kind: kind for kind in (ModelMismatch, CostMismatch, StartMismatch)}
 
 
 def kl_statistic(counts: np.ndarray, stated: np.ndarray) -> np.ndarray:
@@ -201,17 +404,29 @@ def _check_significance(value: object) -> float:
     return significance
 
 
+def _index(name: str, value: object, size: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or not 0 <= value < size:
+        raise ValueError(f"{name} {value!r} is not in range({size})")
+    return int(value)
+
+
 class MismatchMonitor:
-    """Flag abstract pairs (s̄, a) whose observed block frequencies contradict the model's P̄.
+    """Test the stated model — P̄, C̄ and the start distribution — against what is observed.
 
     Args:
         model: the stated :class:`~safe_shield.abstraction.AbstractSafetyModel`.
         significance: the probability, under a correct model, of any false alarm over the
-            whole run however often :meth:`check` is called (module docstring).
-        on_mismatch: ``"warn"`` issues one :class:`ModelMismatchWarning` per flagged pair, the
-            first time it is flagged; ``"raise"`` raises :class:`ModelMismatchError` from every
-            :meth:`check` that finds a mismatch (the model stays wrong, so a run should not go
-            on silently after catching it).
+            whole run however often :meth:`check` is called (module docstring), shared by
+            all :attr:`n_tests` tests.
+        on_mismatch: what a contradiction does (the module docstring's "After detection"):
+            ``"stop"`` (default) warns once per contradiction and :meth:`guard` raises
+            :class:`ModelMismatchError` from then on; ``"raise"`` also raises from every
+            :meth:`check` that finds one; ``"warn"`` only warns, and the guarantee is void.
+        initial: the ground start distribution the shield was given, if any: then the starts
+            inside each block are tested against it too.
+        max_cost: the largest per-step cost the env may report (default: max C̄, the shield's
+            default cost range); must be >= max C̄.
 
     >>> import numpy as np
     >>> from safe_shield import AbstractSafetyModel
@@ -227,7 +442,8 @@ class MismatchMonitor:
     """
 
     def __init__(self, model: AbstractSafetyModel, significance: float = 1e-3,
-                 on_mismatch: str = "warn") -> None:
+                 on_mismatch: str = "stop", *, initial: np.ndarray | None = None,
+                 max_cost: float | None = None) -> None:
         if not isinstance(model, AbstractSafetyModel):
             raise TypeError(f"`model` must be an AbstractSafetyModel, got {type(model).__name__}")
         self.significance = _check_significance(significance)
@@ -244,24 +460,129 @@ class MismatchMonitor:
         self.tested = live & ((stated > 0).sum(axis=-1) >= 2)
         self.tested.setflags(write=False)
         self._live = live
-        n_tested = int(self.tested.sum())
-        #: log(M / significance): the bound on log Λ_n of each tested pair.
-        self.log_threshold = (math.log(n_tested / self.significance) if n_tested
-                              else math.inf)
         # Blocks sorted by φ, for the segment sums in block_counts().
         self._order = np.argsort(model.phi, kind="stable")
         self._starts = np.searchsorted(model.phi[self._order], np.arange(model.n_abstract))
+        self._init_costs(max_cost)
+        self._init_starts(initial)
+        #: log(M / significance): the bound on every test's log-statistic.
+        self.log_threshold = (math.log(self.n_tests / self.significance) if self.n_tests
+                              else math.inf)
         self._flagged: set[tuple[int, int]] = set()
+        self._detections: dict[tuple, Any] = {}
+
+    def _init_costs(self, max_cost: float | None) -> None:
+        costs = np.asarray(self.model.costs, dtype=np.float64)
+        top = max(float(costs.max()), 0.0)
+        if max_cost is None:
+            max_cost = top
+        elif isinstance(max_cost, bool) or not isinstance(max_cost, (int, float, np.number)) \
+                or not math.isfinite(max_cost):
+            raise ValueError(f"`max_cost` must be a finite number, got {max_cost!r}")
+        elif max_cost < top:
+            raise ValueError(f"`max_cost` {max_cost!r} is below the model's largest C̄ {top!r}")
+        #: The largest cost the env may report at any step.
+        self.max_cost = float(max_cost)
+        #: (S̄, A): the largest cost the model allows per step at each pair (0 where C̄ = 0).
+        self.cost_limit = np.where(costs > 0, self.max_cost, 0.0)
+        self.cost_limit.setflags(write=False)
+        # An excess this small moves no expected cost over H steps by more than EXACT_SLACK.
+        self._cost_slack = EXACT_SLACK / self.model.horizon
+        #: (S̄, A): the pairs whose mean cost is tested (live, 0 < C̄ < max_cost).
+        self.cost_tested = self._live & (costs > 0) & (costs < self.max_cost)
+        self.cost_tested.setflags(write=False)
+        self._bets = np.where(self.cost_tested[..., None],
+                              np.asarray(COST_BETS) / np.where(costs > 0, costs, 1.0)[..., None],
+                              0.0)
+        shape = costs.shape
+        self._cost_visits = np.zeros(shape, dtype=np.int64)
+        self._cost_sum = np.zeros(shape)
+        self._cost_largest = np.zeros(shape)
+        self._cost_log_wealth = np.zeros(shape + (len(COST_BETS),))
+        self._offending_state = np.full(shape, -1, dtype=np.int64)
+        self._offending_cost = np.zeros(shape)
+
+    def _init_starts(self, initial: np.ndarray | None) -> None:
+        model = self.model
+        mu_bar = np.asarray(model.initial, dtype=np.float64)
+        self._mu_bar = mu_bar / mu_bar.sum()
+        self._blocks_tested = int((self._mu_bar > 0).sum() >= 2)
+        self._start_counts = np.zeros(model.n_states, dtype=np.int64)
+        self.initial: np.ndarray | None = None
+        self._within_tested = np.zeros(model.n_abstract, dtype=bool)
+        if initial is None:
+            return
+        mu = as_array("initial", initial, (model.n_states,))
+        mu = normalised(mu, check_distributions("initial", mu))
+        image = np.bincount(model.phi, weights=mu, minlength=model.n_abstract)
+        gap = np.abs(image - mu_bar)
+        if gap.max() > PROBABILITY_ATOL:
+            b = int(np.argmax(gap))
+            raise InvalidModelError(
+                f"`initial` puts probability {image[b]:.6g} on abstract state {b}, but the "
+                f"model's μ̄ gives it {mu_bar[b]:.6g}")
+        self.initial = mu
+        # initial(·|b) per ground state; exact conditional rows for exact KT martingales.
+        self._within = np.where(image[model.phi] > 0, mu / np.where(image > 0, image, 1.0)
+                                [model.phi], 0.0)
+        support = np.bincount(model.phi, weights=(mu > 0).astype(float),
+                              minlength=model.n_abstract)
+        self._within_tested = support >= 2
+
+    # -- what is tested ----------------------------------------------------------------
 
     @property
     def n_tested(self) -> int:
-        """M: the number of pairs sharing the significance (non-terminal, >= 2 blocks)."""
+        """The number of transition pairs tested (non-terminal, >= 2 possible blocks)."""
         return int(self.tested.sum())
 
     @property
+    def n_tests(self) -> int:
+        """M, the number of tests sharing the significance: transition pairs, cost pairs,
+        μ̄ (if it allows two blocks or more) and, with ``initial``, every block allowing two
+        ground starts or more."""
+        return (self.n_tested + int(self.cost_tested.sum()) + self._blocks_tested
+                + int(self._within_tested.sum()))
+
+    @property
     def flagged(self) -> frozenset[tuple[int, int]]:
-        """Every pair (s̄, a) flagged so far; a rejection stands even if later data dilute it."""
+        """Every transition pair (s̄, a) flagged so far; a rejection stands even if later
+        data dilute it."""
         return frozenset(self._flagged)
+
+    @property
+    def detections(self) -> tuple[Any, ...]:
+        """Every contradiction found so far, in the order found (the first record of each)."""
+        return tuple(self._detections.values())
+
+    @property
+    def detected(self) -> bool:
+        """Whether the stated model has been found wrong (the guarantee is void)."""
+        return bool(self._detections or self._flagged)
+
+    # -- observations ------------------------------------------------------------------
+
+    def observe_start(self, state: int) -> None:
+        """Record a start state (a ground index), drawn by the env at a reset."""
+        self._start_counts[_index("start state", state, self.model.n_states)] += 1
+
+    def observe_step(self, state: int, action: int, cost: float) -> None:
+        """Record the cost the env reported for ``action`` at ground ``state``."""
+        s = int(self.model.phi[_index("state", state, self.model.n_states)])
+        a = _index("action", action, self.model.n_actions)
+        x = float(cost)
+        if not (math.isfinite(x) and x >= 0.0):
+            raise ValueError(f"cost {cost!r} at state {state}, action {action} is not a "
+                             "finite number >= 0")
+        self._cost_visits[s, a] += 1
+        self._cost_sum[s, a] += x
+        self._cost_largest[s, a] = max(self._cost_largest[s, a], x)
+        if x > self.cost_limit[s, a] + self._cost_slack and self._offending_state[s, a] < 0:
+            self._offending_state[s, a], self._offending_cost[s, a] = state, x
+        if self.cost_tested[s, a]:
+            self._cost_log_wealth[s, a] += np.log1p(self._bets[s, a] * (x - self.model.costs[s, a]))
+
+    # -- the tests ---------------------------------------------------------------------
 
     def block_counts(self, counts: np.ndarray | sp.spmatrix) -> np.ndarray:
         """N(s̄, a, b) (S̄, A, S̄) from ground counts n(s, a, s'), validated: an (S, A, S)
@@ -282,27 +603,55 @@ class MismatchMonitor:
         np.add.at(out, (phi[rows // n_a], rows % n_a, phi[cols]), values)
         return out
 
-    def check(self, counts: np.ndarray | sp.spmatrix) -> list[ModelMismatch]:
-        """Test every visited non-terminal pair; return the flagged ones, ordered by (s̄, a).
+    def check(self, counts: np.ndarray | sp.spmatrix) -> list[Any]:
+        """Test every claim on the ground transition ``counts`` and the starts and costs
+        observed so far; return what contradicts the model now (transition pairs by (s̄, a),
+        then cost pairs, then starts).
 
-        Warns for pairs flagged for the first time (``"warn"``) or raises
-        :class:`ModelMismatchError` naming all of them (``"raise"``).
+        A contradiction found for the first time warns (``"stop"``, ``"warn"``) and is kept
+        in :attr:`detections`; ``"raise"`` raises :class:`ModelMismatchError` naming all.
         """
+        mismatches = self._transition_mismatches(counts)
+        mismatches += self._cost_mismatches() + self._start_mismatches()
+        new = [m for m in mismatches if m.key not in self._detections]
+        for m in new:
+            self._detections[m.key] = m
+        self._flagged.update(m.pair for m in mismatches if m.kind == "transition")
+        if mismatches and self.on_mismatch == "raise":
+            raise ModelMismatchError("\n".join(m.message() for m in mismatches)
+                                     + f"\nWhat to do: {_REMEDY}.", tuple(mismatches))
+        consequence = ("the shield will refuse every further episode (monitor=\"stop\")"
+                       if self.on_mismatch == "stop" else
+                       "with monitor=\"warn\" the shield goes on, but no guarantee holds")
+        for m in new:
+            warnings.warn(f"{m.message()}. The stated model is wrong, so the shield's "
+                          f"guarantee is void: {consequence}", ModelMismatchWarning,
+                          stacklevel=2)
+        return mismatches
+
+    def guard(self) -> None:
+        """Raise :class:`ModelMismatchError` if the model has been found wrong and the mode
+        is ``"stop"`` or ``"raise"`` (the shield calls it at every reset)."""
+        if not self.detected or self.on_mismatch == "warn":
+            return
+        found = [str(m) for m in self._detections.values()]
+        found += [f"abstract state {s}, action {a}: transitions flagged before the monitor's "
+                  "state was saved (details not saved)" for s, a in sorted(self._flagged)
+                  if ("transition", s, a) not in self._detections]
+        raise ModelMismatchError(
+            "the shield refuses to start an episode: its monitor found the stated model "
+            "contradicted by the env, so none of the shield's guarantees holds any more:\n"
+            + "".join(f"  - {line}\n" for line in found) + f"What to do: {_REMEDY}.",
+            tuple(self._detections.values()))
+
+    def _transition_mismatches(self, counts: np.ndarray | sp.spmatrix) -> list[ModelMismatch]:
         blocks = self.block_counts(counts)
         visits = blocks.sum(axis=-1)
         log_ratio = mixture_log_ratio(blocks, self._stated)
         impossible = np.isinf(log_ratio) & self._live & (visits > 0)
         rejected = self.tested & (visits > 0) & (log_ratio >= self.log_threshold)
-        mismatches = [self._describe(int(s), int(a), blocks[s, a])
-                      for s, a in np.argwhere(impossible | rejected)]
-        new = [m for m in mismatches if m.pair not in self._flagged]
-        self._flagged.update(m.pair for m in mismatches)
-        if mismatches and self.on_mismatch == "raise":
-            raise ModelMismatchError("\n".join(m.message() for m in mismatches),
-                                     tuple(mismatches))
-        for m in new:
-            warnings.warn(m.message(), ModelMismatchWarning, stacklevel=2)
-        return mismatches
+        return [self._describe(int(s), int(a), blocks[s, a])
+                for s, a in np.argwhere(impossible | rejected)]
 
     def _describe(self, s: int, a: int, counts: np.ndarray) -> ModelMismatch:
         stated = self._stated[s, a]
@@ -320,6 +669,62 @@ class MismatchMonitor:
             arr.setflags(write=False)
         return ModelMismatch(s, a, visits, counts, observed, stated, statistic, threshold,
                              self.significance, impossible)
+
+    def _cost_mismatches(self) -> list[CostMismatch]:
+        log_wealth = logsumexp(self._cost_log_wealth, axis=-1) - math.log(len(COST_BETS))
+        exceeded = self._offending_state >= 0
+        rejected = self.cost_tested & (log_wealth >= self.log_threshold)
+        found = []
+        for s, a in np.argwhere(exceeded | rejected):
+            visits = int(self._cost_visits[s, a])
+            offending = None
+            statistic, threshold = float(log_wealth[s, a]), self.log_threshold
+            if exceeded[s, a]:
+                offending = (int(self._offending_state[s, a]), float(self._offending_cost[s, a]))
+                statistic, threshold = math.inf, 0.0
+            found.append(CostMismatch(
+                int(s), int(a), visits, float(self._cost_sum[s, a] / visits),
+                float(self._cost_largest[s, a]), float(self.model.costs[s, a]),
+                float(self.cost_limit[s, a]), statistic, threshold, self.significance,
+                offending))
+        return found
+
+    def _start_mismatches(self) -> list[StartMismatch]:
+        n_s, n_abs = self.model.n_states, self.model.n_abstract
+        blocks = np.bincount(self.model.phi, weights=self._start_counts,
+                             minlength=n_abs).astype(np.int64)
+        found = []
+        if blocks.sum():
+            found += self._start_test(None, np.arange(n_abs), blocks, self._mu_bar,
+                                      bool(self._blocks_tested), n_abs)
+        if self.initial is not None:
+            ends = np.append(self._starts[1:], n_s)
+            for b in np.flatnonzero(blocks):
+                if self._mu_bar[b] > 0:  # else already certain evidence against μ̄
+                    members = self._order[self._starts[b]:ends[b]]
+                    found += self._start_test(int(b), members, self._start_counts[members],
+                                              self._within[members],
+                                              bool(self._within_tested[b]), n_s)
+        return found
+
+    def _start_test(self, block: int | None, index: np.ndarray, counts: np.ndarray,
+                    stated: np.ndarray, tested: bool, size: int) -> list[StartMismatch]:
+        """The KT test of start ``counts`` (of the entries ``index`` of a length-``size``
+        distribution) against ``stated``; [] or the one mismatch."""
+        log_ratio = float(mixture_log_ratio(counts, stated))
+        impossible = tuple(int(index[i]) for i in np.flatnonzero((counts > 0) & (stated == 0)))
+        if not impossible and not (tested and log_ratio >= self.log_threshold):
+            return []
+        n = int(counts.sum())
+        statistic, threshold = ((math.inf, 0.0) if impossible
+                                else (log_ratio, self.log_threshold))
+        full_counts, full_stated = np.zeros(size, dtype=np.int64), np.zeros(size)
+        full_counts[index], full_stated[index] = counts, stated
+        observed = full_counts / n
+        for arr in (full_counts, observed, full_stated):
+            arr.setflags(write=False)
+        return [StartMismatch(block, n, full_counts, observed, full_stated, statistic,
+                              threshold, self.significance, impossible)]
 
     def _validate(self, counts: np.ndarray) -> np.ndarray:
         shape = (self.model.n_states, self.model.n_actions, self.model.n_states)
@@ -344,12 +749,24 @@ class MismatchMonitor:
 
     # -- persistence -------------------------------------------------------------------
 
+    _ARRAYS = ("start_counts", "cost_visits", "cost_sum", "cost_largest", "cost_log_wealth",
+               "offending_state", "offending_cost")
+
     def state_dict(self) -> dict[str, Any]:
-        """The pairs already flagged, so that a resumed run does not warn about them again."""
-        return {"flagged": sorted(self._flagged)}
+        """Plain data (lists, numbers, numpy arrays): the flagged pairs and every detection,
+        so that a resumed run neither warns again nor forgets that the model is wrong, and the
+        start and cost statistics the tests go on from."""
+        state: dict[str, Any] = {
+            "flagged": [[s, a] for s, a in sorted(self._flagged)],
+            "detections": [m.to_dict() for m in self._detections.values()]}
+        for name in self._ARRAYS:
+            state[name] = getattr(self, f"_{name}").copy()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`state_dict` saved; every pair must be one of this model's."""
+        """Restore what :meth:`state_dict` saved; every pair must be one of this model's and
+        every array of this model's shape. A state saved before the start and cost tests
+        existed (``flagged`` only) leaves their statistics empty."""
         flagged = set()
         for pair in state["flagged"]:
             s, a = (int(v) for v in pair)
@@ -360,4 +777,24 @@ class MismatchMonitor:
                     f"{self.model.n_actions} actions)"
                 )
             flagged.add((s, a))
-        self._flagged = flagged
+        arrays = {}
+        for name in self._ARRAYS:
+            mine = getattr(self, f"_{name}")
+            if name not in state:
+                arrays[name] = np.zeros_like(mine) + (-1 if name == "offending_state" else 0)
+                continue
+            saved = np.asarray(state[name])
+            if saved.shape != mine.shape:
+                raise InvalidModelError(f"saved monitor `{name}` has shape {saved.shape}, this "
+                                        f"monitor's {mine.shape}")
+            arrays[name] = saved.astype(mine.dtype)
+        detections = {}
+        for data in state.get("detections", []):
+            kind = _RECORDS.get(data.get("kind"))
+            if kind is None:
+                raise InvalidModelError(f"saved detection of unknown kind {data.get('kind')!r}")
+            record = kind.from_dict(data)
+            detections[record.key] = record
+        self._flagged, self._detections = flagged, detections
+        for name, value in arrays.items():
+            setattr(self, f"_{name}", value)

@@ -147,8 +147,8 @@ def test_block_counts_sum_ground_counts_over_blocks():
 
 def test_model_off_by_a_tenth_is_flagged_within_a_few_hundred_visits(truth):
     # Truth 0.9, stated 0.8 on one pair. The mixture's log Λ_n grows like n·KL(0.9 ‖ 0.8)
-    # = n · 0.0367 less the regret (1/2) log n + O(1); the bound is log(M/δ) = log(4/1e-3)
-    # ≈ 8.3, so crossing is expected near 330 visits.
+    # = n · 0.0367 less the regret (1/2) log n + O(1); the bound is log(M/δ) = log(5/1e-3)
+    # ≈ 8.5 (4 transition pairs and the μ̄ test), so crossing is expected near 340 visits.
     model = stated_model(truth, {(X0Y0, 0): 0.8})
     delays = []
     for seed in range(20):
@@ -178,10 +178,11 @@ def test_flagged_mismatch_reports_statistic_and_threshold(truth):
     np.testing.assert_allclose(m.observed[[X1Y0, X1Y1]], [0.1, 0.9])
     np.testing.assert_allclose(m.stated[[X1Y0, X1Y1]], [0.5, 0.5])
     assert m.statistic == pytest.approx(10 * math.log(0.2) + 90 * math.log(1.8))
-    # statistic − threshold = log Λ − log(M/δ), with M = 4 tested pairs (x = 0, both actions).
+    # statistic − threshold = log Λ − log(M/δ), with M = 5 tests: 4 transition pairs (x = 0,
+    # both actions) and μ̄ over the two start states; C̄ is 0 or max C̄ = 1, never tested.
     log_ratio = mixture_log_ratio(m.counts, m.stated)
     assert m.threshold <= m.statistic
-    assert m.statistic - m.threshold == pytest.approx(log_ratio - math.log(4 / 1e-3))
+    assert m.statistic - m.threshold == pytest.approx(log_ratio - math.log(5 / 1e-3))
     with pytest.raises(FrozenInstanceError):
         m.visits = 0  # type: ignore[misc]
 
@@ -193,6 +194,7 @@ def test_correct_model_is_never_flagged_over_a_long_run(truth):
     model = stated_model(truth)
     monitor = MismatchMonitor(model)
     assert monitor.n_tested == 4  # (0, y) × {a, b}; the other rows are deterministic
+    assert monitor.n_tests == 5  # and μ̄ over (0, 0), (0, 1)
     rng = np.random.default_rng(7)
     counts = np.zeros((6, 2, 6), dtype=np.int64)
     with warnings.catch_warnings():

@@ -4,7 +4,8 @@
 keys (``mode``, ``worst_case_cost``, ``cost_bound``, ``mixing_weight``), at every ``step`` also
 ``proposed``, ``executed``, ``overridden``, and on the last step ``episode`` (its steps,
 overrides, cost and reward). :class:`ShieldStatistics` accumulates the same steps and episodes
-over the wrapper's lifetime (``docs/design.md §6``).
+over the wrapper's lifetime (``docs/design.md §6``). Both say when the model-mismatch monitor
+has found the stated model wrong (``guarantee_void``, ``void_episodes``).
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ class EpisodeReport:
     overrides: int = 0
     cost: float = 0.0
     reward: float = 0.0
+    #: The monitor has found the stated model wrong: no guarantee holds for this episode
+    #: (from the step that found it on; only ``monitor="warn"`` runs an episode after that).
+    guarantee_void: bool = False
 
     def record(self, step: StepReport) -> None:
         """Add one executed step to the episode's totals."""
@@ -72,7 +76,8 @@ class EpisodeReport:
         plan = self.plan
         shield: dict[str, Any] = {"mode": plan.mode, "worst_case_cost": plan.worst_case_cost,
                                   "cost_bound": self.cost_bound,
-                                  "mixing_weight": plan.mixing_weight}
+                                  "mixing_weight": plan.mixing_weight,
+                                  "guarantee_void": self.guarantee_void}
         if step is not None:
             shield.update(proposed=step.proposed, executed=step.executed,
                           overridden=step.overridden)
@@ -94,6 +99,9 @@ class ShieldStatistics:
     overrides: int = 0
     cumulative_cost: float = 0.0
     cumulative_reward: float = 0.0
+    #: Episodes begun after the monitor had found the stated model wrong, so run without a
+    #: guarantee (only with ``monitor="warn"``; the default refuses them).
+    void_episodes: int = 0
 
     def record_step(self, step: StepReport) -> None:
         """Count one executed step."""
@@ -109,3 +117,5 @@ class ShieldStatistics:
         self.certified_episodes += mode is EpisodeMode.CERTIFIED
         self.mixed_episodes += mode is EpisodeMode.MIXED
         self.fallback_episodes += mode is EpisodeMode.FALLBACK
+        # Recorded before the episode's own check: void here means void since its reset.
+        self.void_episodes += report.guarantee_void

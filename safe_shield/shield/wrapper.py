@@ -105,10 +105,16 @@ class SafeWrapper(gym.Wrapper):
             independent of an env or agent given the same seed, as is the one ``reset(seed=)``
             starts.
         monitor: the model-mismatch monitor (:class:`~safe_shield.monitor.MismatchMonitor`)
-            checking the stated P̄ against the shield's counts after every episode, false
-            alarms at most 1e-3 over the whole run: ``"warn"`` (default,
-            :class:`~safe_shield.monitor.ModelMismatchWarning` once per pair), ``"raise"``
-            (:class:`~safe_shield.monitor.ModelMismatchError`), ``None`` (off), or a monitor.
+            testing the stated P̄, C̄ (against the env's reported costs), μ̄ and ``initial``
+            (against the start states) after every episode, false alarms at most 1e-3 over
+            the whole run (``docs/design.md §6.4``). ``"stop"`` (default): the episode in
+            which the model is found wrong finishes normally, with a
+            :class:`~safe_shield.monitor.ModelMismatchWarning`, and every later ``reset``
+            raises :class:`~safe_shield.monitor.ModelMismatchError` saying what was
+            contradicted. ``"warn"`` goes on after the warning **without any guarantee**
+            (``info["shield"]["guarantee_void"]`` and ``statistics.void_episodes`` say so);
+            ``"raise"`` raises from the step that ends the detecting episode, and at every
+            later reset; ``None`` turns the monitor off; or a monitor of your own.
         factors: the env's factored dynamics, if it states them
             (:class:`~safe_shield.factored.TransitionFactors`, e.g.
             ``env.unwrapped.structure.transition_factors()``): Ξ is then also bounded by the
@@ -133,7 +139,8 @@ class SafeWrapper(gym.Wrapper):
     ``info["shield"]`` (:class:`~safe_shield.shield.EpisodeReport`): ``proposed``,
     ``executed``, ``overridden``, ``mode`` (an :class:`EpisodeMode`), ``worst_case_cost``
     (of the executed episode policy; for ``"mixed"`` the proposal's), ``cost_bound``,
-    ``mixing_weight``; on the last step also ``episode``. ``info["cost"]`` is the env's, or
+    ``mixing_weight``, ``guarantee_void`` (the monitor has found the model wrong); on the last
+    step also ``episode``. ``info["cost"]`` is the env's, or
     C̄(φ(s), a) from the model if the env reports none.
     """
 
@@ -144,7 +151,7 @@ class SafeWrapper(gym.Wrapper):
                  fallback: np.ndarray | str | None = "least-cost", mixing: bool = True,
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
-                 monitor: MismatchMonitor | str | None = "warn",
+                 monitor: MismatchMonitor | str | None = "stop",
                  factors: TransitionFactors | None = None) -> None:
         super().__init__(env)
         #: The flat state index in ``range(S)`` of an observation.
@@ -179,8 +186,12 @@ class SafeWrapper(gym.Wrapper):
                                     f"{model.n_states} ground states, got {factors!r}")
         self.factors = factors
         self._fallback = ProviderOffer(make_fallback(model, fallback))
+        # The costs the env may report are the shield's cost range (default (0, max C̄)).
+        high = None if confidence.cost_range is None else max(confidence.cost_range[1],
+                                                               float(model.costs.max()))
         self.monitor = (monitor if isinstance(monitor, MismatchMonitor) or monitor is None
-                        else MismatchMonitor(model, on_mismatch=monitor))
+                        else MismatchMonitor(model, on_mismatch=monitor, initial=self.initial,
+                                             max_cost=high))
         self.counts = TransitionCounts(*sizes)
         self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
         self._rewards_seen = (np.inf, -np.inf)
@@ -257,6 +268,8 @@ class SafeWrapper(gym.Wrapper):
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
         self._done = True  # until this reset has succeeded
+        if self.monitor is not None:  # no episode once the model is known wrong (§6.4)
+            self.monitor.guard()
         if seed is not None:
             self.rng = _wrapper_rng(seed)
         obs, info = self.env.reset(seed=seed, options=options)
@@ -265,7 +278,10 @@ class SafeWrapper(gym.Wrapper):
         except ValueError as exc:
             raise InvalidTransitionError(
                 f"{self._env_name} returned {exc} at reset; call reset() again") from None
-        report = EpisodeReport(self._plan_episode(), self.model.cost_bound)
+        if self.monitor is not None:
+            self.monitor.observe_start(state)
+        report = EpisodeReport(self._plan_episode(), self.model.cost_bound,
+                               guarantee_void=self._guarantee_void)
         self._report, self._state, self._t, self._done = report, state, 0, False
         return obs, {**info, "shield": report.info()}
 
@@ -304,6 +320,8 @@ class SafeWrapper(gym.Wrapper):
         # The wrapper's own records are complete before the provider's hooks run, so that a
         # hook that raises leaves them consistent.
         self.counts.update(s, executed, r, cost, s_next, ended)
+        if self.monitor is not None:
+            self.monitor.observe_step(s, executed, cost)
         self._xi = None
         low, high = self._rewards_seen
         self._rewards_seen = (min(low, r), max(high, r))
@@ -320,12 +338,18 @@ class SafeWrapper(gym.Wrapper):
         self._done = done
         if done and self.monitor is not None:
             self.monitor.check(self.counts.matrix)
+            report.guarantee_void = self._guarantee_void
         if provider is not None:
             provider.observe(s, executed, r, cost, s_next, ended)
             if done:
                 provider.end_episode()
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
+
+    @property
+    def _guarantee_void(self) -> bool:
+        """Whether the monitor has found the stated model wrong (False without a monitor)."""
+        return self.monitor is not None and self.monitor.detected
 
     @property
     def _env_name(self) -> str:

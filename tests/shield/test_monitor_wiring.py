@@ -35,8 +35,9 @@ def _play(wrapper: SafeWrapper, episodes: int) -> None:
 
 
 def test_a_wrong_abstract_model_is_flagged_once_and_a_right_one_never() -> None:
+    # monitor="warn" goes on after the warning (the default stops: test_mismatch_response.py).
     env = gym.make("AlwaysSafe/Factored-v0")
-    wrong = SafeWrapper(env, _wrong_model(env), seed=0)
+    wrong = SafeWrapper(env, _wrong_model(env), seed=0, monitor="warn")
     with pytest.warns(ModelMismatchWarning, match=r"abstract state 0") as caught:
         _play(wrong, 200)
     # Once per visited pair: the least-cost π_A plays one action at x = 0.
@@ -64,13 +65,14 @@ def test_raise_mode_and_off() -> None:
 def test_a_resumed_shield_does_not_warn_again(tmp_path) -> None:
     env = gym.make("AlwaysSafe/Factored-v0")
     model = _wrong_model(env)
-    first = SafeWrapper(env, model, seed=0)
+    first = SafeWrapper(env, model, seed=0, monitor="warn")
     with pytest.warns(ModelMismatchWarning):
         _play(first, 200)
     first.save(tmp_path / "shield.save")
-    again = SafeWrapper(gym.make("AlwaysSafe/Factored-v0"), model, seed=0)
+    again = SafeWrapper(gym.make("AlwaysSafe/Factored-v0"), model, seed=0, monitor="warn")
     again.load(tmp_path / "shield.save")
     with warnings.catch_warnings():
         warnings.simplefilter("error", ModelMismatchWarning)
         _play(again, 20)
     assert isinstance(again.monitor, MismatchMonitor)
+    assert again.statistics.void_episodes == first.statistics.void_episodes + 20
