@@ -22,7 +22,7 @@ sys.modules[_SPEC.name] = example
 _SPEC.loader.exec_module(example)
 
 SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost", "cost_bound",
-               "mixing_weight"}
+               "mixing_weight", "guarantee_void"}
 
 
 def hole_probability(env: gym.Env) -> np.ndarray:

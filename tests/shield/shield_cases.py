@@ -15,7 +15,7 @@ from safe_shield.shield import SafeWrapper
 
 ALPHA = 1e-3
 SHIELD_KEYS = {"proposed", "executed", "overridden", "mode", "worst_case_cost", "cost_bound",
-               "mixing_weight"}
+               "mixing_weight", "guarantee_void"}
 #: An abstract Factored policy (x = 0, 1, 2) playing a at x = 1 w.p. 0.1: cost exactly ĉ.
 FACTORED_FALLBACK = np.array([[0.5, 0.5], [0.1, 0.9], [0.5, 0.5]])
 

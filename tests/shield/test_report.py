@@ -37,7 +37,7 @@ def _report() -> EpisodeReport:
 def test_episode_report_builds_info_shield() -> None:
     report = _report()
     base = {"mode": "fallback", "worst_case_cost": 0.04, "cost_bound": 0.1,
-            "mixing_weight": 0.0}
+            "mixing_weight": 0.0, "guarantee_void": False}
     assert report.info() == base
     steps = [StepReport(0, 0, 0.0, 1.0), StepReport(1, 0, 0.5, -2.0), StepReport(1, 1, 1.0, 0.25)]
     for step in steps:
@@ -47,6 +47,8 @@ def test_episode_report_builds_info_shield() -> None:
         **base, "proposed": 1, "executed": 1, "overridden": False,
         "episode": {"steps": 3, "overrides": 1, "cost": 1.5, "reward": -0.75},
     }
+    report.guarantee_void = True  # the monitor found the model wrong
+    assert report.info()["guarantee_void"] is True
 
 
 def test_statistics_record_steps_and_episodes_by_mode() -> None:
@@ -62,3 +64,7 @@ def test_statistics_record_steps_and_episodes_by_mode() -> None:
     assert stats == ShieldStatistics(episodes=2, certified_episodes=1, mixed_episodes=0,
                                      fallback_episodes=1, steps=2, overrides=1,
                                      cumulative_cost=1.5, cumulative_reward=1.0)
+    void = _report()
+    void.guarantee_void = True  # begun after the model was found wrong
+    stats.record(void)
+    assert stats.void_episodes == 1 and stats.episodes == 3
