@@ -264,6 +264,10 @@ class SafeWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset the env and pick this episode's executed policy (certified, else π_A).
 
+        Once the monitor has found the stated model wrong (``monitor="stop"``, the default, or
+        ``"raise"``) this raises :class:`~safe_shield.monitor.ModelMismatchError` instead,
+        before the env is touched (``docs/design.md §6.4``).
+
         If anything raises (the env's reset, an observation outside the state space, the
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
