@@ -1,16 +1,20 @@
 """Three wrong models and what the shield does about them (docs/design.md §6.4).
 
 Each probe runs a shield whose stated model is wrong in one claim, with the default
-``monitor="stop"`` and, for contrast, the opt-out ``monitor="warn"``. An episode *violates*
+``monitor="stop"``, the opt-out ``monitor="warn"`` and the opt-in ``monitor="robust"`` (after
+a P̄ contradiction, the robust least-cost fallback over the data's boxes if its worst case
+is <= ĉ, else the stop). An episode *violates*
 when its executed plan's exact expected cost on the true model exceeds ĉ + 1e-9 (§1). Per
 probe and seed the table gives the episode in which the monitor detected the contradiction,
 how many episodes before it violated, and how many episodes ran after it and violated: 0 under
-the default (the next reset raises ModelMismatchError), almost all under ``"warn"``.
+the default (the next reset raises ModelMismatchError), almost all under ``"warn"``; under
+``"robust"`` the violating episodes after detection and how many ran.
 
 1. **P̄ under-states a hazard.** From the start, action 0 reaches a hazard (every action
    there costs 1) with stated probability 0.1, true probability 0.16, 0.2 or 0.3; action 1
    w.p. 1/2. H = 2, ĉ = 0.15, the identity abstraction. The least-cost π_A plays action 0:
-   stated cost 0.1, true cost 0.16–0.3, so every episode it runs violates.
+   stated cost 0.1, true cost 0.16–0.3, so every episode it runs violates. In variant 1b
+   action 1's hazard is 0.14 (stated right, <= ĉ): a safe policy exists on the data.
 2. **Costs the model never allows.** Factored (paper Fig. 1) reports ``info["cost"] = 5`` at
    every step, its model says C̄ ∈ {0, 1}: true cost 10 per episode against ĉ = 0.1.
 3. **A wrong start inside a block.** Ground states 0 and 1 share the start block (μ̄ is
@@ -21,7 +25,7 @@ A second table measures how fast each statistical test detects, on the monitor a
 observation, then a check): visits of the pair (costs) or starts until detection, over
 ``--speed-runs`` runs at the default significance 1e-3 with M = 1 test.
 
-    python benchmarks/mismatch_probes.py               # 3000 episodes, 3 seeds: ~2 minutes
+    python benchmarks/mismatch_probes.py               # 3000 episodes, 3 seeds: ~4 minutes
     python benchmarks/mismatch_probes.py --seeds 1 --episodes 1000 --speed-runs 20
 """
 
@@ -70,10 +74,10 @@ class ReportedCost(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "cost": self.cost}
 
 
-def hazard_cmdp(p_hazard: float) -> TabularCMDP:
+def hazard_cmdp(p_hazard: float, p_other: float = 0.5) -> TabularCMDP:
     t = np.zeros((4, 2, 4))
     t[0, 0, 1], t[0, 0, 2] = p_hazard, 1.0 - p_hazard
-    t[0, 1, 1] = t[0, 1, 2] = 0.5
+    t[0, 1, 1], t[0, 1, 2] = p_other, 1.0 - p_other
     t[1:, :, 3] = 1.0
     costs = np.zeros((4, 2))
     costs[1] = 1.0
@@ -120,7 +124,8 @@ def run(make, truth: TabularCMDP, episodes: int, monitor: str, seed: int) -> dic
             if detected is None and info["shield"]["guarantee_void"]:
                 detected = k + 1
     return {"detected": detected, "before": before, "after": after, "ran": ran,
-            "refused": refused, "void": wrapper.statistics.void_episodes}
+            "refused": refused, "void": wrapper.statistics.void_episodes,
+            "ran_after": ran - (detected or ran)}
 
 
 def probes(seed: int):
@@ -133,6 +138,14 @@ def probes(seed: int):
             return SafeWrapper(TabularEnv(truth), model, horizon=2, seed=seed,
                                monitor=monitor), None
         yield f"1. P̄ hazard 0.1 stated, {p_true} true", truth, make
+
+    truth = hazard_cmdp(0.3, 0.14)
+    model = AbstractSafetyModel.from_cmdp(hazard_cmdp(0.1, 0.14), np.arange(4))
+
+    def make_b(monitor):
+        return SafeWrapper(TabularEnv(truth), model, horizon=2, seed=seed,
+                           monitor=monitor), None
+    yield "1b. as 1 (0.3 true), action 1 safe", truth, make_b
 
     factored = gym.make("AlwaysSafe/Factored-v0").unwrapped.cmdp
     truth = TabularCMDP(factored.transitions, factored.rewards,
@@ -214,17 +227,21 @@ def main() -> None:
     args = parser.parse_args()
     print("detected: the episode whose end found the contradiction; viol. before: violating "
           "episodes up to it;\nstop / warn: violating episodes after it under the default and "
-          "under monitor=\"warn\" (void: episodes run after it)")
+          "under monitor=\"warn\" (void: episodes run after it); robust: violating / run after "
+          "it under monitor=\"robust\"")
     print(f"{'probe':<38} {'seed':>4} {'detected':>8} {'viol. before':>12} "
-          f"{'stop: viol. after':>22} {'warn: viol. after':>17} {'void':>5}")
+          f"{'stop: viol. after':>22} {'warn: viol. after':>17} {'void':>5} "
+          f"{'robust: viol./ran after':>23}")
     start = time.perf_counter()
     for seed in range(args.seeds):
         for name, truth, make in probes(seed):
             stop = run(make, truth, args.episodes, "stop", seed)
             warn = run(make, truth, args.episodes, "warn", seed)
+            robust = run(make, truth, args.episodes, "robust", seed)
             after = f"{stop['after']} ({'reset raised' if stop['refused'] else 'ran on'})"
             print(f"{name:<38} {seed:>4} {stop['detected']!s:>8} {stop['before']:>12} "
-                  f"{after:>22} {warn['after']:>17} {warn['void']:>5}")
+                  f"{after:>22} {warn['after']:>17} {warn['void']:>5} "
+                  f"{robust['after']:>14} / {robust['ran_after']:<6}")
     speed(args.speed_runs)
     print(f"(episodes {args.episodes}; {time.perf_counter() - start:.0f} s)")
 

@@ -93,7 +93,11 @@ nothing.
 model voids it. ``"stop"`` (the default) warns and makes :meth:`MismatchMonitor.guard` raise
 :class:`ModelMismatchError` from then on (the shield calls it at every reset); ``"raise"``
 also raises from the :meth:`MismatchMonitor.check` that finds it; ``"warn"`` only warns, once
-per contradiction, and the run goes on without a guarantee.
+per contradiction, and the run goes on without a guarantee. ``"robust"`` (opt-in) goes on
+after P̄ contradictions only with :meth:`MismatchMonitor.robust_fallback`, the robust
+least-cost abstract policy over confidence boxes for the contradicted rows (estimated from the
+shield's own block counts; the other rows stay the model's), and only while its worst-case
+cost is <= ĉ; otherwise, and after a C̄ or start contradiction, it stops as ``"stop"`` does.
 
 What the monitor cannot see: a φ that is not cost-model-irrelevant for the true model while
 the block probabilities (and mean costs) averaged over the visited ground states still match
@@ -114,7 +118,8 @@ from scipy.special import gammaln, logsumexp
 
 from ._validation import as_array, check_distributions, normalised
 from .abstraction import AbstractSafetyModel
-from .confidence import count_entries
+from .confidence import TransitionCounts, count_entries
+from .config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from .errors import InvalidModelError
 from .tolerances import EXACT_SLACK, PROBABILITY_ATOL
 
@@ -129,10 +134,11 @@ __all__ = [
     "StartMismatch",
     "kl_statistic",
     "mixture_log_ratio",
+    "robust_least_cost",
 ]
 
 #: Accepted values of ``MismatchMonitor(on_mismatch=...)``; the first is the default.
-ON_MISMATCH = ("stop", "warn", "raise")
+ON_MISMATCH = ("stop", "warn", "raise", "robust")
 
 #: The fractions f of the largest bet 1/C̄ that the cost test averages (module docstring):
 #: halving steps, so that some bet is within a factor 2 of the growth-optimal one for a mean
@@ -147,6 +153,15 @@ _REMEDY = ("correct the model where it is contradicted (P̄, C̄, μ̄ or `initi
            "it from the env's true table with AbstractSafetyModel.from_cmdp, and start a new "
            "shield with it; or construct the SafeWrapper with monitor=\"warn\" to go on "
            "without any guarantee")
+
+
+#: What each mode does after a contradiction, for the warning.
+_CONSEQUENCE = {
+    "stop": "the shield will refuse every further episode (monitor=\"stop\")",
+    "warn": "with monitor=\"warn\" the shield goes on, but no guarantee holds",
+    "robust": "with monitor=\"robust\" the shield goes on only with the robust least-cost "
+              "fallback, if its worst case over the data's boxes for the contradicted rows is "
+              "<= ĉ"}
 
 
 class ModelMismatchWarning(UserWarning):
@@ -395,6 +410,34 @@ def mixture_log_ratio(counts: np.ndarray, stated: np.ndarray) -> np.ndarray:
     return np.where(impossible, np.inf, log_mixture - log_stated)
 
 
+def robust_least_cost(lower: np.ndarray, upper: np.ndarray, costs: np.ndarray,
+                      horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """The least worst-case expected cost over (s, a)-rectangular boxes, by backward induction:
+    V_H = 0, V_t(s) = min_a [C(s, a) + max{p·V_{t+1} : lower <= p <= upper, Σ p = 1}].
+
+    ``lower``, ``upper`` (S, A, S) with Σ lower <= 1 <= Σ upper per row, ``costs`` (S, A).
+    Returns the minimising deterministic policy (H, S, A) and V (H + 1, S). The inner maximum
+    is the greedy fill: every successor gets its lower bound, and the mass left goes to the
+    successors by decreasing V_{t+1}, each up to its upper bound. Min-over-actions of a
+    max-over-box is the robust optimum for rectangular sets (a deterministic policy attains
+    it, G. Iyengar, "Robust dynamic programming", Math. Oper. Res. 30(2), 2005).
+    """
+    n_s, n_a = costs.shape
+    policy = np.zeros((horizon, n_s, n_a))
+    values = np.zeros((horizon + 1, n_s))
+    for t in range(horizon - 1, -1, -1):
+        v = values[t + 1]
+        order = np.argsort(-v, kind="stable")
+        lo, room = lower[:, :, order], (upper - lower)[:, :, order]
+        left = 1.0 - lo.sum(axis=-1, keepdims=True)
+        give = np.clip(np.minimum(room, left - (np.cumsum(room, axis=-1) - room)), 0.0, None)
+        q = costs + ((lo + give) * v[order]).sum(axis=-1)
+        best = np.argmin(q, axis=-1)
+        policy[t, np.arange(n_s), best] = 1.0
+        values[t] = q[np.arange(n_s), best]
+    return policy, values
+
+
 def _check_significance(value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"`significance` must be a number in (0, 1), got {value!r}")
@@ -422,7 +465,9 @@ class MismatchMonitor:
         on_mismatch: what a contradiction does (the module docstring's "After detection"):
             ``"stop"`` (default) warns once per contradiction and :meth:`guard` raises
             :class:`ModelMismatchError` from then on; ``"raise"`` also raises from every
-            :meth:`check` that finds one; ``"warn"`` only warns, and the guarantee is void.
+            :meth:`check` that finds one; ``"warn"`` only warns, and the guarantee is void;
+            ``"robust"`` (opt-in): after a P̄ contradiction :meth:`guard` returns the robust
+            least-cost fallback when its worst case on the data is <= ĉ, else raises.
         initial: the ground start distribution the shield was given, if any: then the starts
             inside each block are tested against it too.
         max_cost: the largest per-step cost the env may report (default: max C̄, the shield's
@@ -620,27 +665,76 @@ class MismatchMonitor:
         if mismatches and self.on_mismatch == "raise":
             raise ModelMismatchError("\n".join(m.message() for m in mismatches)
                                      + f"\nWhat to do: {_REMEDY}.", tuple(mismatches))
-        consequence = ("the shield will refuse every further episode (monitor=\"stop\")"
-                       if self.on_mismatch == "stop" else
-                       "with monitor=\"warn\" the shield goes on, but no guarantee holds")
+        consequence = _CONSEQUENCE.get(self.on_mismatch, "")
         for m in new:
             warnings.warn(f"{m.message()}. The stated model is wrong, so the shield's "
                           f"guarantee is void: {consequence}", ModelMismatchWarning,
                           stacklevel=2)
         return mismatches
 
-    def guard(self) -> None:
-        """Raise :class:`ModelMismatchError` if the model has been found wrong and the mode
-        is ``"stop"`` or ``"raise"`` (the shield calls it at every reset)."""
+    def guard(self, counts: np.ndarray | sp.spmatrix | None = None,
+              confidence: ConfidenceConfig = DEFAULT_CONFIDENCE
+              ) -> tuple[np.ndarray, float] | None:
+        """What may run next (the shield calls it at every reset): None while the model
+        stands, or with ``"warn"``; else :class:`ModelMismatchError` (``"stop"``,
+        ``"raise"``).
+
+        ``"robust"``: after P̄ contradictions only, the robust least-cost fallback (an
+        abstract (H, S̄, A) policy and its worst-case cost) when that cost is <= ĉ +
+        EXACT_SLACK, else the error. Its boxes are the ``confidence`` sets of the abstract
+        block counts (from the ground ``counts``) on the contradicted rows; the other rows,
+        C̄ and μ̄ are the model's (``docs/design.md §6.4``).
+        """
         if not self.detected or self.on_mismatch == "warn":
-            return
+            return None
+        if self.on_mismatch != "robust":
+            raise self._refusal()
+        if any(m.kind != "transition" for m in self._detections.values()):
+            raise self._refusal("the robust fallback needs C̄ and the start distribution to "
+                                "hold, and they are contradicted")
+        if counts is None:
+            raise TypeError("guard() in \"robust\" mode needs the ground `counts`")
+        policy, cost = self.robust_fallback(counts, confidence)
+        bound = self.model.cost_bound
+        if not cost <= bound + EXACT_SLACK:
+            raise self._refusal(f"the robust least-cost fallback's worst case {cost:.6g} over "
+                                "the confidence boxes of the contradicted rows exceeds "
+                                f"ĉ = {bound:g}")
+        return policy, cost
+
+    def robust_fallback(self, counts: np.ndarray | sp.spmatrix,
+                        confidence: ConfidenceConfig = DEFAULT_CONFIDENCE
+                        ) -> tuple[np.ndarray, float]:
+        """The robust least-cost abstract policy (H, S̄, A) and its worst-case cost from μ̄:
+        the flagged rows of P̄ replaced by ``confidence`` boxes around the abstract block
+        counts (:func:`robust_least_cost`).
+
+        Sound when φ is cost-model-irrelevant for the true model (then the abstract states
+        follow a Markov chain whose flagged rows the boxes hold, with the confidence set's
+        probability) and the model's other rows, C̄ and μ̄ are right.
+        """
+        model = self.model
+        n_abs, n_a = model.n_abstract, model.n_actions
+        high = max(float(model.costs.max()), 1.0)
+        boxes = TransitionCounts(n_abs, n_a, self.block_counts(counts)).confidence_set(
+            confidence, horizon=model.horizon, reward_range=(0.0, 1.0),
+            cost_range=(0.0, high), terminal=model.terminal)
+        lower, upper = np.array(self._stated), np.array(self._stated)
+        for s, a in self._flagged:
+            lower[s, a], upper[s, a] = boxes.lower[s, a], boxes.upper[s, a]
+        policy, values = robust_least_cost(lower, upper, np.asarray(model.costs, dtype=float),
+                                           model.horizon)
+        return policy, float(self._mu_bar @ values[0])
+
+    def _refusal(self, why: str | None = None) -> ModelMismatchError:
         found = [str(m) for m in self._detections.values()]
         found += [f"abstract state {s}, action {a}: transitions flagged before the monitor's "
                   "state was saved (details not saved)" for s, a in sorted(self._flagged)
                   if ("transition", s, a) not in self._detections]
-        raise ModelMismatchError(
+        return ModelMismatchError(
             "the shield refuses to start an episode: its monitor found the stated model "
-            "contradicted by the env, so none of the shield's guarantees holds any more:\n"
+            "contradicted by the env, so none of the shield's guarantees holds any more"
+            + ("" if why is None else f" ({why})") + ":\n"
             + "".join(f"  - {line}\n" for line in found) + f"What to do: {_REMEDY}.",
             tuple(self._detections.values()))
 

@@ -7,11 +7,13 @@ product, the betting wealth in closed form), not from the monitor.
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 
 import numpy as np
 import pytest
+from models import box_around, vertex_worst_case
 
 from safe_shield import AbstractSafetyModel, InvalidModelError
 from safe_shield.monitor import (
@@ -21,6 +23,7 @@ from safe_shield.monitor import (
     ModelMismatchError,
     ModelMismatchWarning,
     StartMismatch,
+    robust_least_cost,
 )
 from safe_shield.tolerances import EXACT_SLACK
 
@@ -355,3 +358,28 @@ def test_state_dict_is_plain_data_and_restores_detections_and_statistics():
                                   cost.state_dict()["cost_log_wealth"])
     with pytest.raises(InvalidModelError, match="start_counts"):
         restored.load_state_dict({**cost.state_dict(), "start_counts": np.zeros(5)})
+
+
+# ------------------------------------------------------- the robust fallback's planner
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_robust_least_cost_is_the_best_policy_against_every_vertex(seed):
+    # Brute force: every deterministic Markov policy (2^(3·2) = 64), each evaluated against
+    # every vertex of every box (tests/models.py); the least worst case must be the DP's
+    # value, attained by the DP's policy. Deterministic policies suffice for rectangular sets.
+    rng = np.random.default_rng(seed)
+    n_s, n_a, horizon = 3, 2, 2
+    p = rng.dirichlet(np.ones(n_s), size=(n_s, n_a))
+    lower, upper = box_around(p, rng, 0.3)
+    costs = rng.uniform(0, 1, size=(n_s, n_a))
+    initial = rng.dirichlet(np.ones(n_s))
+    policy, values = robust_least_cost(lower, upper, costs, horizon)
+    assert policy.shape == (horizon, n_s, n_a) and values.shape == (horizon + 1, n_s)
+    best = math.inf
+    for actions in itertools.product(range(n_a), repeat=n_s * horizon):
+        table = np.eye(n_a)[np.array(actions).reshape(horizon, n_s)]
+        best = min(best, vertex_worst_case(table, lower, upper, costs, initial)[0])
+    assert float(initial @ values[0]) == pytest.approx(best, abs=1e-12)
+    assert vertex_worst_case(policy, lower, upper, costs, initial)[0] == pytest.approx(best,
+                                                                                     abs=1e-12)

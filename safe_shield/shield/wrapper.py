@@ -114,7 +114,10 @@ class SafeWrapper(gym.Wrapper):
             contradicted. ``"warn"`` goes on after the warning **without any guarantee**
             (``info["shield"]["guarantee_void"]`` and ``statistics.void_episodes`` say so);
             ``"raise"`` raises from the step that ends the detecting episode, and at every
-            later reset; ``None`` turns the monitor off; or a monitor of your own.
+            later reset; ``"robust"`` (opt-in) goes on after P̄ contradictions only with the
+            robust least-cost π_A over confidence boxes for the contradicted rows, while its
+            worst case is <= ĉ (no proposal is run), else stops; ``None`` turns the monitor
+            off; or a monitor of your own.
         factors: the env's factored dynamics, if it states them
             (:class:`~safe_shield.factored.TransitionFactors`, e.g.
             ``env.unwrapped.structure.transition_factors()``): Ξ is then also bounded by the
@@ -272,8 +275,9 @@ class SafeWrapper(gym.Wrapper):
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
         self._done = True  # until this reset has succeeded
-        if self.monitor is not None:  # no episode once the model is known wrong (§6.4)
-            self.monitor.guard()
+        rescue = None  # no episode once the model is known wrong, but "robust"'s (§6.4)
+        if self.monitor is not None:
+            rescue = self.monitor.guard(self.counts.matrix, self.confidence)
         if seed is not None:
             self.rng = _wrapper_rng(seed)
         obs, info = self.env.reset(seed=seed, options=options)
@@ -284,8 +288,11 @@ class SafeWrapper(gym.Wrapper):
                 f"{self._env_name} returned {exc} at reset; call reset() again") from None
         if self.monitor is not None:
             self.monitor.observe_start(state)
-        report = EpisodeReport(self._plan_episode(), self.model.cost_bound,
-                               guarantee_void=self._guarantee_void)
+        plan = self._plan_episode() if rescue is None else decide(
+            None, None, self.model.lift(rescue[0]), rescue[1], self.model.cost_bound,
+            mixing=False, rng=self.rng)
+        report = EpisodeReport(plan, self.model.cost_bound,
+                               guarantee_void=self._guarantee_void and rescue is None)
         self._report, self._state, self._t, self._done = report, state, 0, False
         return obs, {**info, "shield": report.info()}
 
@@ -341,8 +348,9 @@ class SafeWrapper(gym.Wrapper):
             self.counts.end_episode()
         self._done = done
         if done and self.monitor is not None:
+            known = len(self.monitor.detections)
             self.monitor.check(self.counts.matrix)
-            report.guarantee_void = self._guarantee_void
+            report.guarantee_void |= len(self.monitor.detections) > known  # found just now
         if provider is not None:
             provider.observe(s, executed, r, cost, s_next, ended)
             if done:

@@ -13,6 +13,7 @@ expected detection times come from the statistics written out here, not from the
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import gymnasium as gym
@@ -140,13 +141,13 @@ def test_by_default_no_episode_runs_after_the_model_is_found_wrong() -> None:
     assert wrapper.statistics.void_episodes == 0
 
 
-def hazard_cmdp(p_hazard: float) -> TabularCMDP:
+def hazard_cmdp(p_hazard: float, p_other: float = 0.5) -> TabularCMDP:
     """State 0 (start): action 0 reaches the hazard 1 w.p. ``p_hazard``, else the safe state 2;
-    action 1 w.p. 1/2 each. Every action at the hazard costs 1; all go on to 3 (terminal).
-    H = 2, ĉ = 0.15. The least-cost policy plays action 0 at state 0: its cost is p_hazard."""
+    action 1 w.p. ``p_other``. Every action at the hazard costs 1; all go on to 3 (terminal).
+    H = 2, ĉ = 0.15. An action's cost is its hazard probability."""
     t = np.zeros((4, 2, 4))
     t[0, 0, 1], t[0, 0, 2] = p_hazard, 1.0 - p_hazard
-    t[0, 1, 1] = t[0, 1, 2] = 0.5
+    t[0, 1, 1], t[0, 1, 2] = p_other, 1.0 - p_other
     t[1:, :, 3] = 1.0
     costs = np.zeros((4, 2))
     costs[1] = 1.0
@@ -303,6 +304,54 @@ def test_starts_from_the_stated_distribution_raise_no_alarm() -> None:
         records = run(wrapper, provider, 2000)
     assert len(records) == 2000 and not any(r["void_after"] for r in records)
     assert wrapper.monitor.n_tests == 5
+
+
+# ------------------------------------------------- the opt-in robust continuation ("robust")
+
+
+def test_robust_mode_goes_on_with_a_fallback_safe_on_the_data_alone() -> None:
+    # Action 1's hazard is 0.14 <= ĉ, stated right; action 0's is stated 0.1, truly 0.3, so
+    # the least-cost π_A plays action 0 and violates until detection. After it, the robust
+    # least-cost policy over the data's box for row (0, 0) and the stated row (0, 1) plays
+    # action 1 (robust cost 0.14: the box for (0, 0) holds 0.3 and more), which is truly safe.
+    truth = hazard_cmdp(0.3, 0.14)
+    model = AbstractSafetyModel.from_cmdp(hazard_cmdp(0.1, 0.14), np.arange(4))
+    wrapper = SafeWrapper(TabularEnv(truth), model, horizon=2, seed=1, monitor="robust")
+    with pytest.warns(ModelMismatchWarning, match="robust"):
+        records = run(wrapper, None, 400, truth)
+    assert len(records) == 400 and "refused" not in records[-1]
+    voids = [r["void_after"] for r in records]
+    detected = voids.index(True)
+    assert all(r["cost"] > truth.cost_bound + EXACT_SLACK for r in records[:detected + 1])
+    after = records[detected + 1:]
+    assert len(after) > 100
+    assert all(r["cost"] == pytest.approx(0.14) for r in after)  # action 1, truly safe
+    assert all(r["mode"] == EpisodeMode.FALLBACK and not r["reset_void"] for r in after)
+    assert not any(voids[detected + 1:]) and wrapper.statistics.void_episodes == 0
+    assert wrapper.fallback_cost == pytest.approx(0.14)  # its robust cost: row (0, 1) stated
+
+
+def test_robust_mode_stops_when_no_policy_is_safe_on_the_data() -> None:
+    # Action 1's hazard is 0.5: after detection no policy's robust cost is <= ĉ.
+    truth = hazard_cmdp(0.3)
+    model = AbstractSafetyModel.from_cmdp(hazard_cmdp(0.1), np.arange(4))
+    wrapper = SafeWrapper(TabularEnv(truth), model, horizon=2, seed=1, monitor="robust")
+    with pytest.warns(ModelMismatchWarning):
+        records = run(wrapper, None, 3000, truth)
+    assert "refused" in records[-1] and len(records) < 3000
+    assert [r["void_after"] for r in records[:-1]].index(True) == len(records) - 2
+    assert re.search(r"(?s)refuses.*robust least-cost.*exceeds ĉ = 0\.15",
+                     str(records[-1]["refused"]))
+
+
+def test_robust_mode_stops_on_a_cost_contradiction() -> None:
+    env = gym.make("AlwaysSafe/Factored-v0")
+    wrapper = SafeWrapper(CountingEnv(env, cost=5.0), AbstractSafetyModel.from_env(env), seed=0,
+                          monitor="robust")
+    with pytest.warns(ModelMismatchWarning):
+        records = run(wrapper, None, 10)
+    assert len(records) == 2
+    assert "C̄ and the start" in str(records[1]["refused"])
 
 
 # ----------------------------------------------------------------------------- persistence
