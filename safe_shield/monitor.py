@@ -653,8 +653,9 @@ class MismatchMonitor:
         observed so far; return what contradicts the model now (transition pairs by (s̄, a),
         then cost pairs, then starts).
 
-        A contradiction found for the first time warns (``"stop"``, ``"warn"``) and is kept
-        in :attr:`detections`; ``"raise"`` raises :class:`ModelMismatchError` naming all.
+        A contradiction found for the first time warns (``"stop"``, ``"warn"``,
+        ``"robust"``) and is kept in :attr:`detections`; ``"raise"`` raises
+        :class:`ModelMismatchError` naming all.
         """
         mismatches = self._transition_mismatches(counts)
         mismatches += self._cost_mismatches() + self._start_mismatches()
@@ -691,7 +692,7 @@ class MismatchMonitor:
             raise self._refusal()
         if any(m.kind != "transition" for m in self._detections.values()):
             raise self._refusal("the robust fallback needs C̄ and the start distribution to "
-                                "hold, and they are contradicted")
+                                "hold, and one of them is contradicted")
         if counts is None:
             raise TypeError("guard() in \"robust\" mode needs the ground `counts`")
         policy, cost = self.robust_fallback(counts, confidence)
@@ -715,7 +716,7 @@ class MismatchMonitor:
         """
         model = self.model
         n_abs, n_a = model.n_abstract, model.n_actions
-        high = max(float(model.costs.max()), 1.0)
+        high = max(float(model.costs.max()), 1.0)  # only the transition boxes are used
         boxes = TransitionCounts(n_abs, n_a, self.block_counts(counts)).confidence_set(
             confidence, horizon=model.horizon, reward_range=(0.0, 1.0),
             cost_range=(0.0, high), terminal=model.terminal)

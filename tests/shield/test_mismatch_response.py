@@ -351,7 +351,7 @@ def test_robust_mode_stops_on_a_cost_contradiction() -> None:
     with pytest.warns(ModelMismatchWarning):
         records = run(wrapper, None, 10)
     assert len(records) == 2
-    assert "C̄ and the start" in str(records[1]["refused"])
+    assert "C̄ and the start distribution to hold" in str(records[1]["refused"])
 
 
 # ----------------------------------------------------------------------------- persistence
