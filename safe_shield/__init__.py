@@ -27,6 +27,7 @@ from .errors import (
     InvalidPolicyError,
     InvalidTransitionError,
     ProgramTooLargeError,
+    ReplayWarning,
     SolverError,
     StateMismatchError,
 )
@@ -54,6 +55,7 @@ __all__ = [
     "PolicyProvider",
     "Preset",
     "ProgramTooLargeError",
+    "ReplayWarning",
     "SafeWrapper",
     "ShieldStatistics",
     "Solution",

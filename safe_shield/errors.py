@@ -22,10 +22,9 @@ __all__ = [
     "InvalidStateError",
     "InvalidTransitionError",
     "ProgramTooLargeError",
+    "ReplayWarning",
     "SolverError",
     "StateMismatchError",
-
-
     "Terminated",
 ]
 
@@ -41,6 +40,11 @@ class InvalidPolicyError(ValueError):
 class InvalidTransitionError(ValueError):
     """The environment returned what the shield cannot use: an observation outside the state
     space, a reward that is not a finite number, a cost that is not a finite number >= 0."""
+
+
+class ReplayWarning(UserWarning):
+    """``reset(seed=s)`` repeated a seed: the env replays its random stream, so the shield
+    does not count the replayed transitions as new samples."""
 
 
 class InfeasibleBoundError(ValueError):

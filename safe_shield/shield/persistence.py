@@ -27,9 +27,9 @@ __all__ = ["checked_state"]
 
 #: The fields of a shield state (``SafeWrapper.state_dict``).
 FIELDS = ("fingerprint", "counts", "statistics", "rng", "rewards_seen", "planned_fallback",
-          "fallback_at_last_plan", "monitor")
+          "fallback_at_last_plan", "monitor", "reset_seeds")
 _COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episodes", "steps",
-             "overrides")
+             "overrides", "void_episodes", "replayed_episodes")
 
 
 def checked_state(shield: SafeWrapper, state: object) -> Callable[[], None]:
@@ -44,6 +44,7 @@ def checked_state(shield: SafeWrapper, state: object) -> Callable[[], None]:
     statistics = _statistics(state["statistics"])
     rng = rng_state("rng", state["rng"], shield.rng.bit_generator)
     rewards_seen = _rewards_seen(state["rewards_seen"])
+    reset_seeds = _reset_seeds(state["reset_seeds"])
     restore_fallback = shield._fallback.prepare_load(state, counts.visits)
     # A shield without a monitor ignores a saved one; one with a monitor keeps its own
     # flags when the state has none (the monitor is no part of the fingerprint).
@@ -55,6 +56,7 @@ def checked_state(shield: SafeWrapper, state: object) -> Callable[[], None]:
         shield.counts, shield.statistics = counts, statistics
         shield.rng.bit_generator.state = rng
         shield._rewards_seen = rewards_seen
+        shield._reset_seeds = reset_seeds
         restore_fallback()
         if restore_monitor is not None:
             restore_monitor()
@@ -95,6 +97,16 @@ def _statistics(value: object) -> ShieldStatistics:
         raise InvalidStateError("statistics.episodes", f"= {numbers['episodes']} exceeds "
                                 f"the {numbers['steps']} steps")
     return ShieldStatistics(**numbers)
+
+
+def _reset_seeds(value: object) -> set[int]:
+    """The reset seeds used so far: a list of distinct non-negative integers."""
+    if not isinstance(value, list):
+        raise InvalidStateError("reset_seeds", f"must be a list of seeds, got {value!r}")
+    seeds = {integer(f"reset_seeds[{i}]", v) for i, v in enumerate(value)}
+    if len(seeds) != len(value):
+        raise InvalidStateError("reset_seeds", "lists a seed twice")
+    return seeds
 
 
 def _rewards_seen(value: object) -> tuple[float, float]:

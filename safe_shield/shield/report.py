@@ -5,7 +5,8 @@ keys (``mode``, ``worst_case_cost``, ``caller_worst_case_cost``, ``cost_bound``,
 ``mixing_weight``), at every ``step`` also
 ``proposed``, ``executed``, ``overridden``, and on the last step ``episode`` (its steps,
 overrides, cost and reward). :class:`ShieldStatistics` accumulates the same steps and episodes
-over the wrapper's lifetime (``docs/design.md §6``).
+over the wrapper's lifetime (``docs/design.md §6``). Both say when the model-mismatch monitor
+has found the stated model wrong (``guarantee_void``, ``void_episodes``).
 """
 
 from __future__ import annotations
@@ -56,10 +57,15 @@ class EpisodeReport:
 
     plan: EpisodePlan
     cost_bound: float
+    #: Begun with a reset seed already used (its transitions are not counted).
+    replayed: bool = False
     steps: int = 0
     overrides: int = 0
     cost: float = 0.0
     reward: float = 0.0
+    #: The monitor has found the stated model wrong: no guarantee holds for this episode
+    #: (from the step that found it on; only ``monitor="warn"`` runs an episode after that).
+    guarantee_void: bool = False
 
     def record(self, step: StepReport) -> None:
         """Add one executed step to the episode's totals."""
@@ -74,7 +80,8 @@ class EpisodeReport:
         shield: dict[str, Any] = {"mode": plan.mode, "worst_case_cost": plan.worst_case_cost,
                                   "caller_worst_case_cost": plan.caller_worst_case_cost,
                                   "cost_bound": self.cost_bound,
-                                  "mixing_weight": plan.mixing_weight}
+                                  "mixing_weight": plan.mixing_weight,
+                                  "guarantee_void": self.guarantee_void}
         if step is not None:
             shield.update(proposed=step.proposed, executed=step.executed,
                           overridden=step.overridden)
@@ -96,6 +103,12 @@ class ShieldStatistics:
     overrides: int = 0
     cumulative_cost: float = 0.0
     cumulative_reward: float = 0.0
+    #: Episodes begun after the monitor had found the stated model wrong, so run without a
+    #: guarantee (only with ``monitor="warn"``; the default refuses them).
+    void_episodes: int = 0
+    #: Episodes begun by ``reset(seed=s)`` with a seed already used: the env replays its
+    #: random stream, so their transitions are not fresh samples and are not counted.
+    replayed_episodes: int = 0
 
     def record_step(self, step: StepReport) -> None:
         """Count one executed step."""
@@ -111,3 +124,6 @@ class ShieldStatistics:
         self.certified_episodes += mode is EpisodeMode.CERTIFIED
         self.mixed_episodes += mode is EpisodeMode.MIXED
         self.fallback_episodes += mode is EpisodeMode.FALLBACK
+        # Recorded before the episode's own check: void here means void since its reset.
+        self.void_episodes += report.guarantee_void
+        self.replayed_episodes += report.replayed

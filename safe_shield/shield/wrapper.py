@@ -30,6 +30,7 @@ from ..errors import (
     InvalidPolicyError,
     InvalidStateError,
     InvalidTransitionError,
+    ReplayWarning,
     SolverError,
 )
 from ..factored import TransitionFactors, factored_boxes, intersect
@@ -115,10 +116,19 @@ class SafeWrapper(gym.Wrapper):
             the env only, so that no caller can steer the shield's draws by its reset seeds.
             ``None`` draws the stream from the operating system's entropy.
         monitor: the model-mismatch monitor (:class:`~safe_shield.monitor.MismatchMonitor`)
-            checking the stated P̄ against the shield's counts after every episode, false
-            alarms at most 1e-3 over the whole run: ``"warn"`` (default,
-            :class:`~safe_shield.monitor.ModelMismatchWarning` once per pair), ``"raise"``
-            (:class:`~safe_shield.monitor.ModelMismatchError`), ``None`` (off), or a monitor.
+            testing the stated P̄, C̄ (against the env's reported costs), μ̄ and ``initial``
+            (against the start states) after every episode, false alarms at most 1e-3 over
+            the whole run (``docs/design.md §6.4``). ``"stop"`` (default): the episode in
+            which the model is found wrong finishes normally, with a
+            :class:`~safe_shield.monitor.ModelMismatchWarning`, and every later ``reset``
+            raises :class:`~safe_shield.monitor.ModelMismatchError` saying what was
+            contradicted. ``"warn"`` goes on after the warning **without any guarantee**
+            (``info["shield"]["guarantee_void"]`` and ``statistics.void_episodes`` say so);
+            ``"raise"`` raises from the step that ends the detecting episode, and at every
+            later reset; ``"robust"`` (opt-in) goes on after P̄ contradictions only with the
+            robust least-cost π_A over confidence boxes for the contradicted rows, while its
+            worst case is <= ĉ (no proposal is run), else stops; ``None`` turns the monitor
+            off; or a monitor of your own.
         factors: the env's factored dynamics, if it states them
             (:class:`~safe_shield.factored.TransitionFactors`, e.g.
             ``env.unwrapped.structure.transition_factors()``): Ξ is then also bounded by the
@@ -143,7 +153,8 @@ class SafeWrapper(gym.Wrapper):
     ``info["shield"]`` (:class:`~safe_shield.shield.EpisodeReport`): ``proposed``,
     ``executed``, ``overridden``, ``mode`` (an :class:`EpisodeMode`), ``worst_case_cost``
     (of the executed episode policy; for ``"mixed"`` the proposal's), ``cost_bound``,
-    ``mixing_weight``; on the last step also ``episode``. ``info["cost"]`` is the env's, or
+    ``mixing_weight``, ``guarantee_void`` (the monitor has found the model wrong); on the last
+    step also ``episode``. ``info["cost"]`` is the env's, or
     C̄(φ(s), a) from the model if the env reports none.
     """
 
@@ -154,7 +165,7 @@ class SafeWrapper(gym.Wrapper):
                  fallback: np.ndarray | str | None = "least-cost", mixing: bool = True,
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
-                 monitor: MismatchMonitor | str | None = "warn",
+                 monitor: MismatchMonitor | str | None = "stop",
                  factors: TransitionFactors | None = None) -> None:
         super().__init__(env)
         #: The flat state index in ``range(S)`` of an observation.
@@ -189,8 +200,12 @@ class SafeWrapper(gym.Wrapper):
                                     f"{model.n_states} ground states, got {factors!r}")
         self.factors = factors
         self._fallback = ProviderOffer(make_fallback(model, fallback))
+        # The costs the env may report are the shield's cost range (default (0, max C̄)).
+        high = None if confidence.cost_range is None else max(confidence.cost_range[1],
+                                                               float(model.costs.max()))
         self.monitor = (monitor if isinstance(monitor, MismatchMonitor) or monitor is None
-                        else MismatchMonitor(model, on_mismatch=monitor))
+                        else MismatchMonitor(model, on_mismatch=monitor, initial=self.initial,
+                                             max_cost=high))
         self.counts = TransitionCounts(*sizes)
         self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
         self._rewards_seen = (np.inf, -np.inf)
@@ -198,6 +213,9 @@ class SafeWrapper(gym.Wrapper):
         self.rng = _wrapper_rng(seed)
         self._report: EpisodeReport | None = None
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
+        #: Seeds passed to reset so far, and whether the current episode repeats one.
+        self._reset_seeds: set[int] = set()
+        self._replaying = self._replay_warned = False
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         self.provider = provider
 
@@ -290,20 +308,39 @@ class SafeWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset the env and pick this episode's executed policy (certified, else π_A).
 
+        Once the monitor has found the stated model wrong (``monitor="stop"``, the default, or
+        ``"raise"``) this raises :class:`~safe_shield.monitor.ModelMismatchError` instead,
+        before the env is touched (``docs/design.md §6.4``).
+
         If anything raises (the env's reset, an observation outside the state space, the
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
         self._done = True  # until this reset has succeeded
+        rescue = None  # no episode once the model is known wrong, but "robust"'s (§6.4)
+        if self.monitor is not None:
+            rescue = self.monitor.guard(self.counts.matrix, self.confidence)
         # ``seed`` seeds the env only: the shield's draws come from its own stream, seeded at
         # construction, so that a caller resetting with one seed cannot pick the lottery's
         # outcome or the coupling's uniforms.
         obs, info = self.env.reset(seed=seed, options=options)
+        replaying = self._replaying if seed is None else self._seen_seed(seed)
         try:
             state = self.state_index(obs)
         except ValueError as exc:
             raise InvalidTransitionError(
                 f"{self._env_name} returned {exc} at reset; call reset() again") from None
-        report = EpisodeReport(self._plan_episode(), self.model.cost_bound)
+        self._replaying = replaying
+        if self.monitor is not None and not replaying:
+            self.monitor.observe_start(state)
+        if rescue is None:
+            plan = self._plan_episode()
+        else:  # its cost is a worst case over boxes, not exact: follow point masses only
+            plan = decide(None, None, self.model.lift(rescue[0]), rescue[1],
+                          self.model.cost_bound, mixing=False, rng=self.rng)
+            plan = replace(plan, trust=point_masses(plan.policy).astype(float),
+                           caller_worst_case_cost=rescue[1])
+        report = EpisodeReport(plan, self.model.cost_bound, replayed=replaying,
+                               guarantee_void=self._guarantee_void and rescue is None)
         self._report, self._state, self._t, self._done = report, state, 0, False
         return obs, {**info, "shield": report.info()}
 
@@ -349,8 +386,11 @@ class SafeWrapper(gym.Wrapper):
             self._warn_flag(s_next)
         # The wrapper's own records are complete before the provider's hooks run, so that a
         # hook that raises leaves them consistent.
-        self.counts.update(s, executed, r, cost, s_next, ended)
-        self._xi = None
+        if not self._replaying:  # a replayed transition is no fresh sample (see reset)
+            self.counts.update(s, executed, r, cost, s_next, ended)
+            if self.monitor is not None:
+                self.monitor.observe_step(s, executed, cost)
+            self._xi = None
         low, high = self._rewards_seen
         self._rewards_seen = (min(low, r), max(high, r))
         step = StepReport(proposed, executed, cost, r)
@@ -362,16 +402,49 @@ class SafeWrapper(gym.Wrapper):
         done = ended or truncated
         if done:
             self.statistics.record(report)
-            self.counts.end_episode()
+            if not self._replaying:
+                self.counts.end_episode()
         self._done = done
         if done and self.monitor is not None:
+            known = len(self.monitor.detections)
             self.monitor.check(self.counts.matrix)
+            report.guarantee_void |= len(self.monitor.detections) > known  # found just now
         if provider is not None:
             provider.observe(s, executed, r, cost, s_next, ended)
             if done:
                 provider.end_episode()
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
+
+    def _seen_seed(self, seed: Any) -> bool:
+        """Record a reset seed; whether it was used before (then warn, once).
+
+        ``env.reset(seed=s)`` restarts the env's random stream: with a seed already used, the
+        episode (and every unseeded one after it) replays transitions the shield has counted.
+        Counting them again would shrink Ξ around repeated, not independent, outcomes: the
+        confidence sets need fresh draws, and the monitor would call a correct model wrong.
+        So those episodes run (certified on the counts so far) but are not counted until a
+        fresh seed restarts the stream elsewhere."""
+        try:
+            key = int(seed)
+        except (TypeError, ValueError):
+            raise TypeError(f"reset(seed=) must be an int or None, got {seed!r}") from None
+        seen = key in self._reset_seeds
+        self._reset_seeds.add(key)
+        if seen and not self._replay_warned:
+            self._replay_warned = True
+            warnings.warn(
+                f"reset(seed={key}) repeats a seed: the env replays its random stream, so the "
+                "shield does not count this episode's transitions (nor those of the unseeded "
+                "episodes after it) as new samples; it learns again after a reset with a "
+                "fresh seed or from an unseeded stream that was never replayed",
+                ReplayWarning, stacklevel=3)
+        return seen
+
+    @property
+    def _guarantee_void(self) -> bool:
+        """Whether the monitor has found the stated model wrong (False without a monitor)."""
+        return self.monitor is not None and self.monitor.detected
 
     @property
     def _env_name(self) -> str:
@@ -475,6 +548,7 @@ class SafeWrapper(gym.Wrapper):
         return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
                 "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
                 "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
+                "reset_seeds": sorted(self._reset_seeds),
                 "monitor": None if self.monitor is None else self.monitor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from scipy import stats
@@ -25,7 +26,7 @@ from shield_cases import (
     simple,
 )
 
-from safe_shield import AbstractSafetyModel, evaluate, worst_case_cost
+from safe_shield import AbstractSafetyModel, ReplayWarning, evaluate, worst_case_cost
 from safe_shield.confidence import TransitionCounts
 from safe_shield.config import ConfidenceConfig
 from safe_shield.shield import SafeWrapper
@@ -202,6 +203,7 @@ def test_abstract_trust_of_pi_a_is_exact_on_every_model() -> None:
 # ------------------------------------------------------------------------ seeded resets
 
 
+@pytest.mark.filterwarnings("ignore::safe_shield.ReplayWarning")  # expected: one seed
 def test_resetting_with_one_seed_every_episode_cannot_steer_the_lottery() -> None:
     """The mixing lottery comes from the shield's own stream, seeded at construction: resetting
     with the same seed every episode draws the proposal in a share λ of the episodes."""
@@ -237,3 +239,33 @@ def test_a_run_is_reproducible_from_its_construction_seed() -> None:
         runs.append([(str(r["reset_info"]["shield"]["mode"]),
                       [s["info"]["shield"]["executed"] for s in r["steps"]]) for r in records])
     assert runs[0] == runs[1]
+
+
+# ------------------------------------------------------- replayed env streams are not data
+
+
+def test_resetting_with_one_seed_every_episode_is_not_taken_for_new_data() -> None:
+    """reset(seed=3) every episode replays SlipperyRobot's random stream: counted as fresh
+    samples the repeats made the monitor call the correct model wrong (and stop the shield)
+    after about 20 episodes. Replayed episodes are not counted; a fresh seed counts again."""
+    env = gym.make("AlwaysSafe/SlipperyRobot-v0")
+    wrapper = SafeWrapper(env, env.unwrapped.default_abstraction(), None, seed=1)
+
+    def episode(seed):
+        wrapper.reset(seed=seed)
+        done = False
+        while not done:
+            *_, terminated, truncated, _ = wrapper.step(0)
+            done = terminated or truncated
+
+    episode(3)
+    first = wrapper.counts.matrix.sum()
+    with pytest.warns(ReplayWarning, match="repeats a seed"):
+        episode(3)
+    for _ in range(300):
+        episode(3)
+    assert wrapper.counts.matrix.sum() == first
+    assert wrapper.statistics.replayed_episodes == 301
+    assert not wrapper.monitor.detected
+    episode(4)  # a fresh seed: counted
+    assert wrapper.counts.matrix.sum() > first
