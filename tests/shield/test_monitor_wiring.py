@@ -25,8 +25,8 @@ def _wrong_model(env: gym.Env) -> AbstractSafetyModel:
                                right.horizon, right.cost_bound, right.terminal)
 
 
-def _play(wrapper: SafeWrapper, episodes: int) -> None:
-    for k in range(episodes):
+def _play(wrapper: SafeWrapper, episodes: int, first_seed: int = 0) -> None:
+    for k in range(first_seed, first_seed + episodes):
         wrapper.reset(seed=k)
         done = False
         while not done:
@@ -73,6 +73,6 @@ def test_a_resumed_shield_does_not_warn_again(tmp_path) -> None:
     again.load(tmp_path / "shield.save")
     with warnings.catch_warnings():
         warnings.simplefilter("error", ModelMismatchWarning)
-        _play(again, 20)
+        _play(again, 20, first_seed=200)  # seeds 0..199 would replay the first run's stream
     assert isinstance(again.monitor, MismatchMonitor)
     assert again.statistics.void_episodes == first.statistics.void_episodes + 20
