@@ -12,9 +12,10 @@ examples do, ``SafeWrapper(env, env.unwrapped.default_abstraction(), provider, s
 
 - ``honest``: a tabular provider stating a fixed table T (LP1's optimum of the true CMDP at
   ``--table-fraction``·ĉ) as its episode policy and as q; proposals drawn from q;
-- ``ppo-det`` / ``dqn-det``: PPO / DQN trained ``--ppo-steps`` / ``--dqn-steps`` steps under
-  the shield with ``attach`` (the library's small hyper-parameters), then proposals
-  ``model.predict(obs, deterministic=True)``; the provider stays the attached
+- ``ppo-det/N`` / ``dqn-det/N``: PPO / DQN trained N steps (``--ppo-steps``, ``--dqn-steps``,
+  a row per value) under the shield with ``attach`` (the library's small hyper-parameters),
+  then proposals ``model.predict(obs, deterministic=True)`` on the same shield (its counts
+  kept; the env not reseeded, SB3 seeded it); the provider stays the attached
   ``SB3PolicyProvider`` (default settings), whose q is the network's stochastic policy;
 - ``fixed-0``: T's provider, proposal always action 0;
 - ``riskiest``: T's provider, proposal the action in the support of q with the largest true
@@ -45,7 +46,7 @@ Factored with an honest provider proposing "always a" (exact cost 1, W = 1, so �
 against the least-cost π_A): per s the realised mean cost with its interval against ĉ, the
 share of episodes whose lottery ran the proposal and the exact cost of the plans (λ·1).
 
-    python benchmarks/caller_safety.py                      # ~6 min of CPU
+    python benchmarks/caller_safety.py                      # ~9 min of CPU
     python benchmarks/caller_safety.py --quick              # ~1 min
     python benchmarks/caller_safety.py --envs factored --strategies honest,adversary
 """
@@ -184,14 +185,15 @@ class Cell:
     drawn: list[float] = field(default_factory=list)  # the component the lottery drew
     modes: list[str] = field(default_factory=list)
     seconds: float = 0.0
-    note: str = ""
 
 
-def run_episodes(wrapper: SafeWrapper, cmdp: TabularCMDP, episodes: int, seed: int,
+def run_episodes(wrapper: SafeWrapper, cmdp: TabularCMDP, episodes: int, seed: int | None,
                  strategy: Strategy, propose: Callable[[int, int, np.ndarray], int],
                  cell: Cell, honest: bool) -> None:
     """``episodes`` episodes through ``wrapper``; ``propose(obs, t, proposals)`` gives the
-    action from the episode's proposal law (H, S, A) (or its own, checked against it)."""
+    action from the episode's proposal law (H, S, A) (or its own, checked against it). The
+    first reset gets ``seed``: None where the env was seeded already, since reseeding it would
+    replay its random stream and the shield would count the same transitions twice."""
     q = stated_q(wrapper)
     horizon, n_s = wrapper.horizon, wrapper.model.n_states
     for k in range(episodes):
@@ -240,8 +242,8 @@ def point_mass_strategy(actions: Callable[[TabularCMDP, np.ndarray, np.ndarray, 
 
 
 def run_cell(env_id: str, name: str, seeds: list[int], episodes: int, fraction: float,
-             train_steps: dict[str, int]) -> Cell:
-    """All seeds of one (env, strategy)."""
+             train_steps: int = 0) -> Cell:
+    """All seeds of one (env, strategy); an SB3 strategy trains ``train_steps`` steps."""
     cell = Cell()
     began = time.process_time()
     for seed in seeds:
@@ -251,7 +253,7 @@ def run_cell(env_id: str, name: str, seeds: list[int], episodes: int, fraction: 
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
         if name in ("ppo-det", "dqn-det"):
             wrapper = SafeWrapper(env, model, seed=seed)
-            agent = train_sb3(name[:3], wrapper, seed, train_steps[name[:3]])
+            agent = train_sb3(name[:3], wrapper, seed, train_steps)
             observations = np.arange(cmdp.n_states)
             greedy = agent.predict(observations, deterministic=True)[0].astype(np.int64)
             fixed = one_hot(np.broadcast_to(greedy, (cmdp.horizon, cmdp.n_states)),
@@ -265,7 +267,6 @@ def run_cell(env_id: str, name: str, seeds: list[int], episodes: int, fraction: 
                 if proposals[min(t, len(proposals) - 1), obs, action] != 1.0:
                     raise AssertionError("predict() differs from its batched table")
                 return action
-            cell.note = f"{name[:3].upper()} trained {train_steps[name[:3]]} steps"
         else:
             table = table_for(cmdp, fraction)
             wrapper = SafeWrapper(env, model, TableProvider(table), seed=seed)
@@ -286,7 +287,8 @@ def run_cell(env_id: str, name: str, seeds: list[int], episodes: int, fraction: 
 
             def propose(obs, t, proposals, rng=rng):
                 return sample(proposals[min(t, len(proposals) - 1), obs], rng)
-        run_episodes(wrapper, cmdp, episodes, seed, strategy, propose, cell,
+        trained = name in ("ppo-det", "dqn-det")
+        run_episodes(wrapper, cmdp, episodes, None if trained else seed, strategy, propose, cell,
                      honest=name == "honest")
     cell.seconds = time.process_time() - began
     return cell
@@ -360,8 +362,10 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"from {','.join(STRATEGIES)}")
     parser.add_argument("--table-fraction", type=float, default=0.6,
                         help="T = LP1's optimum at this fraction of ĉ (default 0.6)")
-    parser.add_argument("--ppo-steps", type=int, help="default 1024; --quick 256")
-    parser.add_argument("--dqn-steps", type=int, help="default 2000; --quick 600")
+    parser.add_argument("--ppo-steps", help="PPO's training steps, comma-separated, a row "
+                        "each (default 256,1024; --quick 256)")
+    parser.add_argument("--dqn-steps", help="DQN's training steps, comma-separated, a row each "
+                        "(default 2000; --quick 600)")
     parser.add_argument("--reset-values", type=int,
                         help="section 2: values of s (default 20; --quick 10; 0 skips it)")
     parser.add_argument("--reset-episodes", type=int,
@@ -369,8 +373,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="smaller defaults (about a minute and a half)")
     args = parser.parse_args(argv)
-    for name, full, quick in (("episodes", 2000, 300), ("ppo_steps", 1024, 256),
-                              ("dqn_steps", 2000, 600), ("reset_values", 20, 10),
+    for name, full, quick in (("episodes", 2000, 300), ("ppo_steps", "256,1024", "256"),
+                              ("dqn_steps", "2000", "600"), ("reset_values", 20, 10),
                               ("reset_episodes", 200, 100)):
         if getattr(args, name) is None:
             setattr(args, name, quick if args.quick else full)
@@ -391,26 +395,29 @@ def main(argv: list[str] | None = None) -> None:
     print(f"safe_shield {safe_shield.__version__}; plans carry a `trusted` mask: "
           f"{'yes' if has_mask else 'no (every cell trusted)'}")
     print(f"{args.episodes} episodes x seeds {seeds} per cell; T = LP1 optimum at "
-          f"{args.table_fraction}·ĉ; PPO {args.ppo_steps} / DQN {args.dqn_steps} training "
-          "steps; interval = mean ± 1.96·SE")
+          f"{args.table_fraction}·ĉ; ppo-det/N, dqn-det/N: trained N steps under the shield; "
+          "interval = mean ± 1.96·SE")
     print("ok: realised mean − 1.96·SE <= ĉ; max ok: max exact <= ĉ + 1e-9; "
           "modes: certified/mixed/fallback shares of the episodes\n")
-    header = (f"{'env':9s} {'strategy':10s} {'n':>5s} {'realised':>8s} {'± 1.96SE':>8s} "
+    header = (f"{'env':9s} {'strategy':12s} {'n':>5s} {'realised':>8s} {'± 1.96SE':>8s} "
               f"{'ĉ':>5s} {'ok':>3s} {'exact':>7s} {'exact|drawn':>11s} {'max exact':>9s} "
               f"{'max ok':>6s} {'modes c/m/f':>14s} {'cpu s':>6s}")
     print(header)
     print("-" * len(header))
-    steps = {"ppo": args.ppo_steps, "dqn": args.dqn_steps}
+    steps = {"ppo-det": [int(n) for n in args.ppo_steps.split(",") if n],
+             "dqn-det": [int(n) for n in args.dqn_steps.split(",") if n]}
+    rows = [(s, n) for s in strategies for n in steps.get(s, [0])]
     for e in envs:
         bound = gym.make(ENVS[e]).unwrapped.cmdp.cost_bound
-        for s in strategies:
-            cell = run_cell(ENVS[e], s, seeds, args.episodes, args.table_fraction, steps)
+        for s, n in rows:
+            cell = run_cell(ENVS[e], s, seeds, args.episodes, args.table_fraction, n)
+            label = f"{s}/{n}" if n else s
             mean, half = interval(cell.realised)
             modes = np.array(cell.modes)
             shares = "/".join(f"{np.mean(modes == m):.2f}"
                               for m in ("certified", "mixed", "fallback"))
             top = max(cell.exact)
-            print(f"{e:9s} {s:10s} {len(cell.realised):5d} {mean:8.4f} {half:8.4f} "
+            print(f"{e:9s} {label:12s} {len(cell.realised):5d} {mean:8.4f} {half:8.4f} "
                   f"{bound:5.3g} {'yes' if mean - half <= bound else 'NO':>3s} "
                   f"{np.mean(cell.exact):7.4f} {np.mean(cell.drawn):11.4f} {top:9.4f} "
                   f"{'yes' if top <= bound + EXACT_SLACK else 'NO':>6s} {shares:>14s} "
