@@ -148,6 +148,22 @@ def adversary(cmdp: TabularCMDP, kernels: np.ndarray) -> np.ndarray:
     return actions
 
 
+def check_kernels() -> None:
+    """A hand-solved case of :func:`coupling_kernels`, run before anything is measured.
+
+    p = (0.5, 0.5), q = (0.8, 0.2): proposal 0 is kept with probability p(0)/q(0) = 0.625,
+    else the residual (p − q)⁺ = (0, 0.3) gives action 1; proposal 1 has p(1) >= q(1) and is
+    kept. Honest proposals then execute 0.8·(0.625, 0.375) + 0.2·(0, 1) = (0.5, 0.5) = p; at
+    an untrusted cell every proposal executes p.
+    """
+    p, q = np.array([[[0.5, 0.5]]]), np.array([[[0.8, 0.2]]])
+    kernels = coupling_kernels(p, q, np.ones((1, 1), dtype=bool))
+    assert np.allclose(kernels[0, 0], [[0.625, 0.375], [0.0, 1.0]], rtol=0, atol=1e-15)
+    assert np.allclose(law(kernels, q), p, rtol=0, atol=1e-15)
+    untrusted = coupling_kernels(p, q, np.zeros((1, 1), dtype=bool))
+    assert np.array_equal(untrusted[0, 0], [[0.5, 0.5], [0.5, 0.5]])
+
+
 # --- providers and proposers ------------------------------------------------------------------
 
 class TableProvider(PolicyProvider):
@@ -378,6 +394,7 @@ def main(argv: list[str] | None = None) -> None:
                               ("reset_episodes", 200, 100)):
         if getattr(args, name) is None:
             setattr(args, name, quick if args.quick else full)
+    check_kernels()
     torch.set_num_threads(1)
     envs = [e for e in args.envs.split(",") if e]
     strategies = [s for s in args.strategies.split(",") if s]
