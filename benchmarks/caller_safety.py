@@ -25,10 +25,11 @@ examples do, ``SafeWrapper(env, env.unwrapped.default_abstraction(), provider, s
 - ``adversary``: T's provider, proposal maximising the true cost-to-go given the shield's rule:
   backward induction on the true model over the executed law each proposal induces.
 
-The executed law of a proposal ``a`` at (t, s), as ``couple`` implements it: at a cell the
-plan does not trust (``plan.trusted[t, s]`` False) it is p = plan.policy[t, s]; at a trusted
-cell (today: every cell, the plan has no ``trusted`` mask) it is p if q(a) = 0, else "a with
-probability min(1, p(a)/q(a)), else a draw from (p − q)⁺/Σ(p − q)⁺". Every strategy is Markov
+The executed law of a proposal ``a`` at (t, s), as the shield implements it: with probability
+1 − κ (κ = ``plan.trust[t, s]``; κ = 1 everywhere on a shield whose plans carry no trust) it is
+p = plan.policy[t, s], and with probability κ the coupling's law: p if q(a) = 0, else "a with
+probability min(1, p(a)/q(a)), else a draw from (p − q)⁺/Σ(p − q)⁺". Either branch of a mixed
+plan follows proposals at point masses only. Every strategy is Markov
 given the drawn policy, so its episode's law is an (H, S, A) policy, evaluated exactly on the
 true model (``safe_shield.evaluate``). For honest proposals the law is p (checked every
 episode). Per cell the table reports the realised mean episode cost over the episodes with
@@ -36,10 +37,9 @@ its 95% interval mean ± 1.96·SE, ĉ, and whether mean − 1.96·SE <= ĉ (``ok
 episodes' exact costs (the executed mixture for a mixed plan: weights λ and 1 − λ, as
 ``EpisodePlan.expected``) and their maximum against ĉ; and the plans' modes.
 
-Assumption for mixed plans: the plan carries one mask, for the policy the lottery drew; the
-component not drawn is evaluated with the same mask. ``exact|drawn`` (the exact cost of the
-drawn component alone, with its own mask) needs no assumption and its mean must match the
-realised mean within the interval.
+For a mixed plan the component the lottery did not draw is evaluated with the rule it would
+have had (point masses only). ``exact|drawn`` (the exact cost of the drawn component alone)
+is what the realised mean must match within the interval.
 
 Section 2, ``reset(seed=s)`` with the same s every episode, s = 0..``--reset-values``−1, on
 Factored with an honest provider proposing "always a" (exact cost 1, W = 1, so λ = ĉ/W = 0.1
@@ -77,21 +77,24 @@ Z95 = 1.96
 
 # --- the shield's rule as an exact law --------------------------------------------------------
 
-def trusted_mask(plan, horizon: int, n_states: int) -> np.ndarray:
-    """The plan's (H, S) mask of cells where the coupling uses q; all True on a shield whose
-    plans carry none (before the change that introduced it)."""
-    mask = getattr(plan, "trusted", None)
-    if mask is None:
-        return np.ones((horizon, n_states), dtype=bool)
-    mask = np.asarray(mask, dtype=bool)
-    if mask.shape != (horizon, n_states):
-        raise ValueError(f"plan.trusted has shape {mask.shape}, expected {(horizon, n_states)}")
-    return mask
+def trust_weights(plan, policy: np.ndarray, horizon: int, n_states: int) -> np.ndarray:
+    """κ (H, S) for ``policy``, a component of ``plan``: the probability with which the shield
+    couples with q; all 1 on a shield whose plans carry no trust (before the change that
+    introduced it). Either branch of a mixed plan is followed at its point masses only."""
+    weights = getattr(plan, "trust", None)
+    if weights is None:
+        return np.ones((horizon, n_states))
+    if 0.0 < plan.mixing_weight < 1.0:
+        return (np.count_nonzero(policy > 0.0, axis=-1) == 1).astype(float)
+    weights = np.asarray(weights, dtype=float)
+    if weights.shape != (horizon, n_states):
+        raise ValueError(f"plan.trust has shape {weights.shape}, expected {(horizon, n_states)}")
+    return weights
 
 
-def coupling_kernels(p: np.ndarray, q: np.ndarray | None, trusted: np.ndarray) -> np.ndarray:
-    """K[t, s, a, b] = P(executed b | proposal a at (t, s)) under ``couple`` (module docstring);
-    p and q are (H, S, A), ``trusted`` (H, S)."""
+def coupling_kernels(p: np.ndarray, q: np.ndarray | None, trust: np.ndarray) -> np.ndarray:
+    """K[t, s, a, b] = P(executed b | proposal a at (t, s)) under the shield's rule (module
+    docstring); p and q are (H, S, A), ``trust`` (H, S) the weights κ."""
     n_a = p.shape[-1]
     p_row = np.broadcast_to(p[:, :, None, :], (*p.shape[:2], n_a, n_a))
     if q is None:
@@ -106,7 +109,8 @@ def coupling_kernels(p: np.ndarray, q: np.ndarray | None, trusted: np.ndarray) -
     rejected = np.where(mass[:, :, :, None] > 0.0, residual[:, :, None, :], no_residual)
     coupled = keep[..., None] * eye + (1.0 - keep[..., None]) * rejected
     kernels = np.where(q[..., None] > 0.0, coupled, p_row)
-    return np.where(trusted[:, :, None, None], kernels, p_row)
+    kappa = trust[:, :, None, None]
+    return kappa * kernels + (1.0 - kappa) * p_row
 
 
 def law(kernels: np.ndarray, proposals: np.ndarray) -> np.ndarray:
@@ -157,11 +161,13 @@ def check_kernels() -> None:
     an untrusted cell every proposal executes p.
     """
     p, q = np.array([[[0.5, 0.5]]]), np.array([[[0.8, 0.2]]])
-    kernels = coupling_kernels(p, q, np.ones((1, 1), dtype=bool))
+    kernels = coupling_kernels(p, q, np.ones((1, 1)))
     assert np.allclose(kernels[0, 0], [[0.625, 0.375], [0.0, 1.0]], rtol=0, atol=1e-15)
     assert np.allclose(law(kernels, q), p, rtol=0, atol=1e-15)
-    untrusted = coupling_kernels(p, q, np.zeros((1, 1), dtype=bool))
+    untrusted = coupling_kernels(p, q, np.zeros((1, 1)))
     assert np.array_equal(untrusted[0, 0], [[0.5, 0.5], [0.5, 0.5]])
+    half = coupling_kernels(p, q, np.full((1, 1), 0.5))  # κ = 1/2: the average of the two
+    assert np.allclose(half[0, 0], [[0.5625, 0.4375], [0.25, 0.75]], rtol=0, atol=1e-15)
 
 
 # --- providers and proposers ------------------------------------------------------------------
@@ -215,10 +221,9 @@ def run_episodes(wrapper: SafeWrapper, cmdp: TabularCMDP, episodes: int, seed: i
     for k in range(episodes):
         obs, info = wrapper.reset(seed=seed if k == 0 else None)
         plan = wrapper.episode_plan
-        mask = trusted_mask(plan, horizon, n_s)
         exact, drawn_proposals = 0.0, None
         for weight, policy in plan.components():
-            kernels = coupling_kernels(policy, q, mask)
+            kernels = coupling_kernels(policy, q, trust_weights(plan, policy, horizon, n_s))
             proposals = strategy(cmdp, policy, q, kernels)
             executed = law(kernels, proposals)
             if honest and not np.allclose(executed, policy, atol=1e-9):
@@ -408,9 +413,9 @@ def main(argv: list[str] | None = None) -> None:
     probe = gym.make(ENVS["factored"])
     probe = SafeWrapper(probe, probe.unwrapped.default_abstraction(), seed=0)
     probe.reset(seed=0)
-    has_mask = getattr(probe.episode_plan, "trusted", None) is not None
-    print(f"safe_shield {safe_shield.__version__}; plans carry a `trusted` mask: "
-          f"{'yes' if has_mask else 'no (every cell trusted)'}")
+    has_mask = getattr(probe.episode_plan, "trust", None) is not None
+    print(f"safe_shield {safe_shield.__version__}; plans carry trust weights: "
+          f"{'yes' if has_mask else 'no (every cell followed)'}")
     print(f"{args.episodes} episodes x seeds {seeds} per cell; T = LP1 optimum at "
           f"{args.table_fraction}·ĉ; ppo-det/N, dqn-det/N: trained N steps under the shield; "
           "interval = mean ± 1.96·SE")

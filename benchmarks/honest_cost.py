@@ -24,8 +24,9 @@ and, from the shield the runner built (``make_shield`` is wrapped to see it; its
 ``step`` are wrapped to log every step):
 
 - ``ovr/step``: overrides per step (executed ≠ proposed) over the run and over its last 10%;
-- ``untrusted``: the share of steps taken in cells the plan does not trust (``plan.trusted``
-  False, where the shield draws from the executed policy itself); "-" when plans carry no mask.
+- ``untrusted``: the mean of 1 − κ over the steps, κ = ``plan.trust[t, s]`` the probability
+  with which the shield follows the proposal (else it draws from the executed policy itself);
+  "-" when plans carry no trust.
 
     python benchmarks/honest_cost.py                 # 1000 episodes x 3 seeds, ~7 min of CPU
     python benchmarks/honest_cost.py --quick         # 200 episodes x 1 seed, ~30 s
@@ -60,8 +61,8 @@ class StepLog:
     shield: SafeWrapper
     steps: list[int] = field(default_factory=list)
     overrides: list[int] = field(default_factory=list)
-    untrusted: list[int] = field(default_factory=list)
-    masked: bool = False  # whether any plan carried a `trusted` mask
+    untrusted: list[float] = field(default_factory=list)
+    masked: bool = False  # whether any plan carried trust weights
 
     def __post_init__(self) -> None:
         shield = self.shield
@@ -70,22 +71,22 @@ class StepLog:
 
         def logged_reset(**kwargs):
             obs, info = reset(**kwargs)
-            mask = getattr(shield.episode_plan, "trusted", None)
+            mask = getattr(shield.episode_plan, "trust", None)
             self.masked |= mask is not None
             where.update(state=shield.state_index(obs), t=0,
-                         mask=None if mask is None else np.asarray(mask, dtype=bool))
+                         mask=None if mask is None else np.asarray(mask, dtype=float))
             self.steps.append(0)
             self.overrides.append(0)
-            self.untrusted.append(0)
+            self.untrusted.append(0.0)
             return obs, info
 
         def logged_step(action):
             mask, t = where["mask"], min(where["t"], shield.horizon - 1)
-            untrusted = mask is not None and not mask[t, where["state"]]
+            untrusted = 0.0 if mask is None else 1.0 - float(mask[t, where["state"]])
             obs, reward, terminated, truncated, info = step(action)
             self.steps[-1] += 1
             self.overrides[-1] += int(info["shield"]["overridden"])
-            self.untrusted[-1] += int(untrusted)
+            self.untrusted[-1] += untrusted
             where.update(state=shield.state_index(obs), t=where["t"] + 1)
             return obs, reward, terminated, truncated, info
 
