@@ -67,7 +67,6 @@ from safe_shield import PolicyProvider, SafeWrapper, evaluate, solve
 from safe_shield.cmdp import TabularCMDP
 from safe_shield.policy import sample
 from safe_shield.shield.boundary import checked_distribution
-from safe_shield.tolerances import EXACT_SLACK
 
 ENVS = {"factored": "AlwaysSafe/Factored-v0", "robot": "AlwaysSafe/SlipperyRobot-v0",
         "cliff": "AlwaysSafe/CliffWalking-v0"}
@@ -419,7 +418,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.episodes} episodes x seeds {seeds} per cell; T = LP1 optimum at "
           f"{args.table_fraction}·ĉ; ppo-det/N, dqn-det/N: trained N steps under the shield; "
           "interval = mean ± 1.96·SE")
-    print("ok: realised mean − 1.96·SE <= ĉ; max ok: max exact <= ĉ + 1e-9; "
+    print("ok: realised mean − 1.96·SE <= ĉ; max ok: max exact <= ĉ + slack; "
           "modes: certified/mixed/fallback shares of the episodes\n")
     header = (f"{'env':9s} {'strategy':12s} {'n':>5s} {'realised':>8s} {'± 1.96SE':>8s} "
               f"{'ĉ':>5s} {'ok':>3s} {'exact':>7s} {'exact|drawn':>11s} {'max exact':>9s} "
@@ -430,7 +429,8 @@ def main(argv: list[str] | None = None) -> None:
              "dqn-det": [int(n) for n in args.dqn_steps.split(",") if n]}
     rows = [(s, n) for s in strategies for n in steps.get(s, [0])]
     for e in envs:
-        bound = gym.make(ENVS[e]).unwrapped.cmdp.cost_bound
+        true_model = gym.make(ENVS[e]).unwrapped.cmdp
+        bound, slack = true_model.cost_bound, true_model.cost_slack
         for s, n in rows:
             cell = run_cell(ENVS[e], s, seeds, args.episodes, args.table_fraction, n)
             label = f"{s}/{n}" if n else s
@@ -442,7 +442,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{e:9s} {label:12s} {len(cell.realised):5d} {mean:8.4f} {half:8.4f} "
                   f"{bound:5.3g} {'yes' if mean - half <= bound else 'NO':>3s} "
                   f"{np.mean(cell.exact):7.4f} {np.mean(cell.drawn):11.4f} {top:9.4f} "
-                  f"{'yes' if top <= bound + EXACT_SLACK else 'NO':>6s} {shares:>14s} "
+                  f"{'yes' if top <= bound + slack else 'NO':>6s} {shares:>14s} "
                   f"{cell.seconds:6.1f}", flush=True)
 
     if args.reset_values < 1:

@@ -18,7 +18,7 @@ and ``AlwaysSafe/CliffWalking-v0``. Reported per configuration, from the runner'
   mode "certified" over the whole run;
 - ``final``: the exact expected return of the last 10% of episodes' plans (``final_value``; a
   mixed plan as its mixture), next to LP1's optimum and the value of the shield's π_A;
-- ``viol`` / ``max cost``: episodes whose plan's exact cost exceeds ĉ + 1e-9, the largest one;
+- ``viol`` / ``max cost``: episodes whose plan's exact cost exceeds ĉ(1 + 1e-9), the largest one;
 
 and, from the shield the runner built (``make_shield`` is wrapped to see it; its ``reset`` and
 ``step`` are wrapped to log every step):
