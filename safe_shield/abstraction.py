@@ -20,7 +20,7 @@ from .cmdp import TabularCMDP
 from .errors import InfeasibleBoundError, InvalidModelError
 from .evaluation import evaluate, min_expected_cost
 from .policy import as_time_dependent
-from .tolerances import IRRELEVANCE_ATOL, cost_slack
+from .tolerances import IRRELEVANCE_ATOL, cost_scale, cost_slack
 
 __all__ = ["AbstractSafetyModel", "cost_ancestors"]
 
@@ -160,7 +160,7 @@ class AbstractSafetyModel:
     @property
     def cost_scale(self) -> float:
         """H·max C̄: the largest expected cost an episode can have."""
-        return float(self.horizon) * max(float(np.max(self.costs, initial=0.0)), 0.0)
+        return cost_scale(self.horizon, self.costs)
 
     @property
     def cost_slack(self) -> float:

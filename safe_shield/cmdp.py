@@ -18,7 +18,7 @@ from ._validation import (
     normalised,
 )
 from .errors import InvalidModelError
-from .tolerances import PROBABILITY_ATOL, cost_slack
+from .tolerances import PROBABILITY_ATOL, cost_scale, cost_slack
 
 __all__ = ["TabularCMDP"]
 
@@ -202,7 +202,7 @@ class TabularCMDP:
     @property
     def cost_scale(self) -> float:
         """H·max C̄: the largest expected cost an episode can have."""
-        return float(self.horizon) * max(float(np.max(self.costs, initial=0.0)), 0.0)
+        return cost_scale(self.horizon, self.costs)
 
     @property
     def cost_slack(self) -> float:

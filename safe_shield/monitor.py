@@ -216,8 +216,26 @@ class _Persisted:
         return self.message()  # type: ignore[attr-defined]
 
 
+class _PairRecord(_Persisted):
+    """A record about one abstract pair (s̄, a): its subclasses' fields ``abstract_state`` and
+    ``action`` name it."""
+
+    abstract_state: int
+    action: int
+
+    @property
+    def pair(self) -> tuple[int, int]:
+        """(s̄, a)."""
+        return self.abstract_state, self.action
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """What was contradicted: (kind, s̄, a)."""
+        return self.kind, self.abstract_state, self.action
+
+
 @dataclass(frozen=True, eq=False)
-class ModelMismatch(_Persisted):
+class ModelMismatch(_PairRecord):
     """One abstract pair (s̄, a) whose observed successor blocks contradict P̄(·|s̄, a).
 
     ``counts`` (S̄,) are N(s̄, a, ·), ``observed`` their frequencies N/n, ``stated`` the row
@@ -240,16 +258,6 @@ class ModelMismatch(_Persisted):
     significance: float
     impossible: tuple[int, ...] = ()
 
-    @property
-    def pair(self) -> tuple[int, int]:
-        """(s̄, a)."""
-        return self.abstract_state, self.action
-
-    @property
-    def key(self) -> tuple[str, int, int]:
-        """What was contradicted: ("transition", s̄, a)."""
-        return self.kind, self.abstract_state, self.action
-
     def message(self) -> str:
         """A one-paragraph description naming the pair, both distributions and the counts."""
         shown = np.flatnonzero((self.stated > 0) | (self.counts > 0))
@@ -268,7 +276,7 @@ class ModelMismatch(_Persisted):
 
 
 @dataclass(frozen=True, eq=False)
-class CostMismatch(_Persisted):
+class CostMismatch(_PairRecord):
     """One abstract pair (s̄, a) whose reported costs contradict C̄(s̄, a).
 
     ``visits``, ``mean`` and ``largest`` summarise the costs the env reported there, ``stated``
@@ -291,16 +299,6 @@ class CostMismatch(_Persisted):
     threshold: float
     significance: float
     offending: tuple[int, float] | None = None
-
-    @property
-    def pair(self) -> tuple[int, int]:
-        """(s̄, a)."""
-        return self.abstract_state, self.action
-
-    @property
-    def key(self) -> tuple[str, int, int]:
-        """What was contradicted: ("cost", s̄, a)."""
-        return self.kind, self.abstract_state, self.action
 
     def message(self) -> str:
         """A one-paragraph description naming the pair, the stated and the reported costs."""

@@ -8,6 +8,10 @@ sums) are treated as equal.
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
+
 __all__ = [
     "BOX_ATOL",
     "DUAL_GAP_RTOL",
@@ -16,6 +20,7 @@ __all__ = [
     "IRRELEVANCE_ATOL",
     "OCCUPANCY_ATOL",
     "PROBABILITY_ATOL",
+    "cost_scale",
     "cost_slack",
 ]
 
@@ -27,6 +32,11 @@ BOUND_RTOL = 1e-9
 #: have): rounding in a recursion or an LP is relative to the costs summed, not to ĉ, and a
 #: plan aimed at ĉ = 0 must not fail on a few ulps of it.
 SCALE_RTOL = 1e-12
+
+
+def cost_scale(horizon: int, costs: Any) -> float:
+    """H·max C: the largest expected cost an episode can have (costs are >= 0)."""
+    return float(horizon) * max(float(np.max(costs, initial=0.0)), 0.0)
 
 
 def cost_slack(bound: float, scale: float) -> float:

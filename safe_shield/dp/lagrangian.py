@@ -49,7 +49,7 @@ from ..confidence import ConfidenceSet
 from ..errors import InfeasibleBoundError, InvalidModelError, SolverError
 from ..evaluation import evaluate
 from ..lp.status import SolverStatus
-from ..tolerances import DUAL_GAP_RTOL, PROBABILITY_ATOL, cost_slack
+from ..tolerances import DUAL_GAP_RTOL, PROBABILITY_ATOL, cost_scale, cost_slack
 from .induction import MixedModel, Problem, Vertex, distributions, greedy
 
 __all__ = ["DPSolution", "solve_lp1_dp", "solve_lp2_dp", "solve_lp4_tight_dp"]
@@ -124,7 +124,7 @@ class _Bracket:
 
 def _slack(problem: Problem, bound: float) -> float:
     """The cost slack at ``bound`` for the problem's cost scale H·max C."""
-    return cost_slack(bound, problem.horizon * max(float(np.max(problem.cost, initial=0.0)), 0.0))
+    return cost_slack(bound, cost_scale(problem.horizon, problem.cost))
 
 
 def _search(problem: Problem, bound: float, what: str) -> _Bracket:
