@@ -47,7 +47,7 @@ from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate
 from safe_shield.config import ConfidenceConfig
 from safe_shield.experiments.compare import episode_evaluation
 from safe_shield.integrations.lagrangian import SIGNALS, UPDATES, attach_lagrangian
-from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach, episode_plan
+from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
 
 ENVS = {"factored": "AlwaysSafe/Factored-v0", "cliff": "AlwaysSafe/CliffWalking-v0"}
 _NET = {"net_arch": [64, 64]}
@@ -128,7 +128,7 @@ def run(name: str, algo: str, shielded: bool, lagrangian: bool, seed: int, episo
     provider.training = False  # DQN's table without the warm-up rule
     own = evaluate(cmdp, provider.episode_policy())
     if shielded:
-        plan = episode_plan(wrapper)
+        plan = wrapper.episode_plan
         final_cost, final_value = episode_evaluation(cmdp, plan.policy, plan.mixing_weight,
                                                      plan.proposal, plan.fallback)
     else:
