@@ -48,10 +48,10 @@ __all__ = [
     "TRUST_SEARCH_STEPS",
     "Trust",
     "abstract_table",
+    "abstract_table_of",
     "abstract_trust",
     "choose_trust",
     "ground_trust",
-    "is_abstract",
     "point_masses",
 ]
 
@@ -157,9 +157,11 @@ def ground_trust(policy: np.ndarray, confidence_set: ConfidenceSet,
     return choose_trust(evaluate, budget)
 
 
-def is_abstract(policy: np.ndarray, model: AbstractSafetyModel) -> bool:
-    """Whether a ground policy (H, S, A) is the same in every ground state of each block."""
-    return bool(np.array_equal(policy, model.lift(abstract_table(policy, model))))
+def abstract_table_of(policy: np.ndarray, model: AbstractSafetyModel) -> np.ndarray | None:
+    """The abstract (H, S̄, A) table of a ground policy that is the same in every ground state
+    of each block, else None."""
+    table = abstract_table(policy, model)
+    return table if np.array_equal(policy, model.lift(table)) else None
 
 
 def abstract_table(lifted: np.ndarray, model: AbstractSafetyModel) -> np.ndarray:

@@ -47,10 +47,9 @@ from .report import EpisodeMode, EpisodeReport, ShieldStatistics, StepReport
 from .spaces import StateIndex, check_action_space, episode_horizon
 from .trust import (
     Trust,
-    abstract_table,
+    abstract_table_of,
     abstract_trust,
     ground_trust,
-    is_abstract,
     point_masses,
 )
 
@@ -295,8 +294,8 @@ class SafeWrapper(gym.Wrapper):
         cached = self._abstract_trust
         if cached is not None and np.array_equal(cached[0], plan.policy):
             return cached[1]
-        if is_abstract(plan.policy, self.model):
-            table = abstract_table(plan.policy, self.model)
+        table = abstract_table_of(plan.policy, self.model)
+        if table is not None:
             trust = abstract_trust(table, self.model, budget=budget)
             self._abstract_trust = (plan.policy.copy(), trust)
             return trust

@@ -1,0 +1,6 @@
+"""The shield tests share tests/models.py (the tests' rounding allowance, SLACK)."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
