@@ -269,3 +269,31 @@ def test_resetting_with_one_seed_every_episode_is_not_taken_for_new_data() -> No
     assert not wrapper.monitor.detected
     episode(4)  # a fresh seed: counted
     assert wrapper.counts.matrix.sum() > first
+
+
+def test_sb3_greedy_evaluation_through_the_shield_stays_within_the_bound() -> None:
+    """A PPO trained briefly under the shield, then evaluated with predict(deterministic=True)
+    (the default of evaluate_policy) while its provider still states the sampled policy."""
+    from stable_baselines3 import PPO
+
+    from safe_shield.integrations.sb3 import attach
+
+    env, model = factored()
+    wrapper = SafeWrapper(env, model, seed=0)
+    ppo = PPO("MlpPolicy", wrapper, seed=0, n_steps=64, batch_size=32, n_epochs=2, verbose=0)
+    ppo.learn(256, callback=attach(ppo))
+    costs = []
+    obs, _ = wrapper.reset()
+    for _ in range(1500):
+        total, done = 0.0, False
+        while not done:
+            action, _ = ppo.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = wrapper.step(int(action))
+            total += info["cost"]
+            done = terminated or truncated
+        costs.append(total)
+        obs, _ = wrapper.reset()
+        plan = wrapper.episode_plan
+        assert plan.caller_worst_case_cost <= model.cost_bound + model.cost_slack or \
+            0.0 < plan.mixing_weight < 1.0
+    assert_mean_at_most(np.array(costs), model.cost_bound)
