@@ -5,11 +5,8 @@ from __future__ import annotations
 import errno
 import os
 from collections.abc import Sequence
+from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from .lp.status import SolverStatus
 
 __all__ = [
     "DELETE_TO_RERUN",
@@ -65,9 +62,11 @@ class InfeasibleBoundError(ValueError):
 
 
 class SolverError(RuntimeError):
-    """An LP solve did not end optimal, or its policy stayed above the bound; see ``status``."""
+    """An LP solve did not end optimal, or its policy stayed above the bound; see ``status``,
+    a :class:`~safe_shield.lp.status.SolverStatus` (typed here as its base, ``Enum``, because
+    every module imports this one and the LP package imports it too)."""
 
-    def __init__(self, message: str, *, status: SolverStatus) -> None:
+    def __init__(self, message: str, *, status: Enum) -> None:
         super().__init__(message)
         self.status = status
 

@@ -21,17 +21,10 @@ The classes below are imported on first access (``safe_shield_envs.SimpleEnv``).
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 from gymnasium.envs.registration import WrapperSpec
-
-if TYPE_CHECKING:
-    from .base import FactoredStructure, TabularEnv
-    from .cliff import CliffWalkingCostEnv
-    from .factored import FactoredEnv
-    from .robot import SlipperyRobotEnv
-    from .simple import SimpleEnv
 
 __all__ = [
     "ENV_IDS",
@@ -96,6 +89,8 @@ def follow_horizon(env: gym.Env, registered: int) -> gym.Env:
 
 
 def __getattr__(name: str) -> Any:
+    # Not imported for type checkers either: every env module imports safe_shield, which
+    # imports this package to register the envs.
     if name in _LAZY:
         return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

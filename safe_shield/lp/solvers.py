@@ -37,8 +37,8 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -47,8 +47,7 @@ from .status import SolverStatus, from_highs, from_pyomo
 
 if TYPE_CHECKING:
     import pyomo.environ
-
-    from .formulation import LinearProgram
+    import scipy.sparse as sp
 
 __all__ = [
     "INTERRUPT_SIGNALS",
@@ -130,13 +129,35 @@ def _limit_for(time_limit: float | None) -> float | None:
     return _time_limit if time_limit is None else _checked_seconds(time_limit)
 
 
-def program_size(lp: LinearProgram) -> tuple[int, int, int]:
+class Program(Protocol):
+    """What a solve path reads of a linear program.
+
+    :class:`~safe_shield.lp.formulation.LinearProgram` is the implementation; the solvers name
+    only this much of it, so that they sit below the formulation that calls them.
+    """
+
+    name: str
+    sense: str  # "max" or "min"
+    blocks: Mapping[str, Any]  # name -> VariableBlock (shape, offset)
+    groups: Mapping[str, Any]  # name -> ConstraintGroup (matrix, lower, upper, index, ...)
+
+    @property
+    def n_columns(self) -> int: ...
+
+    def column_upper(self) -> np.ndarray: ...
+
+    def objective_vector(self) -> np.ndarray: ...
+
+    def stacked(self) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]: ...
+
+
+def program_size(lp: Program) -> tuple[int, int, int]:
     """(rows, columns, nonzeros) of ``lp``."""
     groups = lp.groups.values()
     return (sum(g.n_rows for g in groups), lp.n_columns, sum(g.matrix.nnz for g in groups))
 
 
-def require_optimal(status: SolverStatus, lp: LinearProgram, raw: object,
+def require_optimal(status: SolverStatus, lp: Program, raw: object,
                     time_limit: float | None = None) -> None:
     """Raise :class:`SolverError` carrying ``status`` unless it is optimal.
 
@@ -241,7 +262,7 @@ def silence_highs_banner() -> None:
         os.close(devnull)
 
 
-def solve_highs(lp: LinearProgram, *,
+def solve_highs(lp: Program, *,
                 time_limit: float | None = None) -> tuple[np.ndarray, float]:
     """Solve ``lp`` with highspy; returns (solution vector, objective).
 
@@ -313,7 +334,7 @@ def solve_highs(lp: LinearProgram, *,
     return solution, sign * float(h.getInfo().objective_function_value)
 
 
-def to_pyomo(lp: LinearProgram) -> pyomo.environ.ConcreteModel:
+def to_pyomo(lp: Program) -> pyomo.environ.ConcreteModel:
     """Build a Pyomo ``ConcreteModel``: one ``Var`` per block, one ``Constraint`` per group.
 
     Constraint ``C7`` is indexed by its rows' index tuples, e.g. ``model.C7[t, s, a, s2]``.
@@ -364,7 +385,7 @@ def to_pyomo(lp: LinearProgram) -> pyomo.environ.ConcreteModel:
     return model
 
 
-def solve_pyomo(lp: LinearProgram, *,
+def solve_pyomo(lp: Program, *,
                 time_limit: float | None = None) -> tuple[np.ndarray, float]:
     """Build the Pyomo model and solve it with Pyomo's HiGHS interface (``appsi_highs``).
 
