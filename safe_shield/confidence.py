@@ -29,12 +29,11 @@ from ._validation import (
 from .bounds import kl_support_boxes
 from .config import DEFAULT_CONFIDENCE, ConfidenceConfig, Preset
 from .errors import DamagedFileError, InvalidModelError, InvalidTransitionError
-from .sparse import BoxTable, csr_rows
+from .intervals import BoxTable, SparseBoxes, block_sums, csr_rows, dense_boxes
 from .tolerances import BOX_ATOL, PROBABILITY_ATOL
 
 if TYPE_CHECKING:
     from .abstraction import AbstractSafetyModel
-    from .certify import SparseBoxes
 
 __all__ = ["ConfidenceSet", "TransitionCounts", "count_entries"]
 
@@ -52,7 +51,7 @@ def fill_box(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """A distribution in each box: start at ``lower``, then fill successors in index order.
 
     (The certifier's greedy maximiser of ``p · V`` is the same fill in decreasing V order,
-    done in place inside :func:`~safe_shield.certify.robust_cost`.)
+    done by :meth:`~safe_shield.intervals.SparseBoxes.fill`.)
     """
     room = upper - lower
     remaining = 1.0 - lower.sum(axis=-1, keepdims=True)
@@ -72,7 +71,7 @@ class ConfidenceSet:
 
     Arrays are copied and read-only; inputs are never mutated. A set built from counts
     (:meth:`TransitionCounts.confidence_set`) is stored by its support instead
-    (:attr:`table`, a :class:`~safe_shield.sparse.BoxTable`: the observed successors and one
+    (:attr:`table`, a :class:`~safe_shield.intervals.BoxTable`: the observed successors and one
     shared bound for the others, ``docs/design.md §4.4``); its ``lower``, ``upper`` and
     ``estimate`` are then built on first access, and the certifier and the DP planners never
     ask for them.
@@ -230,7 +229,7 @@ class ConfidenceSet:
         data disagree with the known model) that block is first reset to [0, 1], keeping only
         its sum. Rows of states known to be terminal are left pinned to their self-loop.
         A set stored by its support gives one stored by its support
-        (:meth:`~safe_shield.sparse.BoxTable.tightened`: one rest box per (s, a) and block).
+        (:meth:`~safe_shield.intervals.BoxTable.tightened`: one rest box per (s, a) and block).
         """
         # Ξ and the model are immutable: a second call with the same model (the AlwaysSafe
         # plan, then its certificate) returns the set the first one built.
@@ -252,9 +251,7 @@ class ConfidenceSet:
     def _within_abstraction_dense(self, model: AbstractSafetyModel) -> ConfidenceSet:
         """:meth:`within_abstraction` on the (S, A, S) arrays."""
         # Block sums by one pass over the boxes (a product with the (S, S̄) one-hot matrix
-        # costs S̄ times more); the helper lives with the certifier, which imports this module.
-        from .certify import block_sums
-
+        # costs S̄ times more).
         phi = model.phi
         n_abstract, n_s, n_a = model.n_abstract, self.n_states, self.n_actions
         ones = np.bincount(phi, minlength=n_abstract).astype(np.float64)  # Σ_b of [0, 1] boxes
@@ -314,8 +311,6 @@ class ConfidenceSet:
         wanted: a tightened table has them, one from counts has not; ``block_mass`` is not
         read).
         """
-        from .certify import dense_boxes
-
         # A table's blocks are the ones it was built with: one for a set from counts, the
         # abstraction's for a tightened one. Asked otherwise, the dense boxes are filled.
         if self.table is not None and self.table.tight == (phi is not None):
@@ -551,7 +546,7 @@ class TransitionCounts:
                terminal: np.ndarray | None = None) -> ConfidenceSet:
         """Ξ for ``config`` with both ranges set (``horizon`` may be None for the paper preset).
 
-        Built by support (:class:`~safe_shield.sparse.BoxTable`): each observed (s, a, s') is
+        Built by support (:class:`~safe_shield.intervals.BoxTable`): each observed (s, a, s') is
         listed with its bounds; every other successor of a visited pair has count 0, so its
         box is the same for all of them, [0, e(0, n)], and is stored once per pair; an
         unvisited pair has [0, 1] (estimate 1/S) for all.

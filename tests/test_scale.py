@@ -1,4 +1,4 @@
-"""The sparse greedy fill (``safe_shield.certify.SparseBoxes``) against the dense one it replaces.
+"""The sparse greedy fill (``safe_shield.intervals.SparseBoxes``) against the dense one it replaces.
 
 The reference is the dense robust recursion the certifier used before (kept here verbatim as
 :func:`robust_cost_dense`): at every step it sorts V_{t+1} and fills every (s, a) over all
@@ -19,18 +19,9 @@ import functools
 import numpy as np
 import pytest
 
-import safe_shield.certify as certify
+import safe_shield.intervals.fill as fill_module
 from safe_shield import AbstractSafetyModel, ConfidenceSet, TransitionCounts
-from safe_shield.certify import (
-    LONG_RUN,
-    MAX_EXPLICIT,
-    PAD_RUN,
-    SparseBoxes,
-    block_sums,
-    fill_order,
-    narrow_groups,
-    robust_cost,
-)
+from safe_shield.certify import robust_cost
 from safe_shield.config import ConfidenceConfig
 from safe_shield.dp.induction import (
     TIE_RTOL,
@@ -41,6 +32,9 @@ from safe_shield.dp.induction import (
     evaluate_plan,
     greedy,
 )
+from safe_shield.intervals import SparseBoxes, block_sums, fill_order, narrow_groups
+from safe_shield.intervals.fill import MAX_EXPLICIT
+from safe_shield.intervals.kernels import LONG_RUN, PAD_RUN
 from safe_shield.tolerances import BOX_ATOL
 
 
@@ -200,17 +194,17 @@ def any_size(request, monkeypatch):
     densely by default, which would leave the sparse paths untested on small instances)
     and the free pairs' fill applied as a sparse matrix (a large model's path)."""
     if request.param == "sparse":
-        monkeypatch.setattr(certify, "DENSE_BOXES", 0)
-        monkeypatch.setattr(certify, "FREE_MATRIX", 0)
+        monkeypatch.setattr(fill_module, "DENSE_BOXES", 0)
+        monkeypatch.setattr(fill_module, "FREE_MATRIX", 0)
 
 
 @pytest.fixture(params=["free terms", "free matrix"])
 def sparse_only(request, monkeypatch):
     """Store every box sparsely, however small; the free pairs' fill summed term by term
     (small models), then as one sparse matrix product (large ones)."""
-    monkeypatch.setattr(certify, "DENSE_BOXES", 0)
+    monkeypatch.setattr(fill_module, "DENSE_BOXES", 0)
     if request.param == "free matrix":
-        monkeypatch.setattr(certify, "FREE_MATRIX", 0)
+        monkeypatch.setattr(fill_module, "FREE_MATRIX", 0)
 
 
 # ----------------------------------------------------------------------------- tests

@@ -1,7 +1,7 @@
 """Models, counts and confidence sets stored by their support against the dense forms.
 
 A confidence set built from counts is stored as its observed successors plus one shared rest
-box per (s, a) (``safe_shield.sparse.BoxTable``, ``docs/design.md §4.4``). References are
+box per (s, a) (``safe_shield.intervals.BoxTable``, ``docs/design.md §4.4``). References are
 independent of that store: the dense KL boxes of ``safe_shield.bounds.kl_boxes`` and the
 preset formulas of ``docs/design.md §4`` written out over every (s, a, s'); the same set given
 as dense arrays, which takes the dense paths (``SparseBoxes.from_dense``, the dense
@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from models import instances, random_policy
 
-import safe_shield.certify as certify
+import safe_shield.intervals.fill as fill_module
 from safe_shield import (
     AbstractSafetyModel,
     ConfidenceSet,
@@ -111,13 +111,13 @@ def lp_value(program) -> float:
 def both_stores(check) -> None:
     """Run ``check()`` as is, then with every box stored sparsely however small (small
     stores are filled densely by default)."""
-    default = certify.DENSE_BOXES
+    default = fill_module.DENSE_BOXES
     try:
         for value in (default, 0):
-            certify.DENSE_BOXES = value
+            fill_module.DENSE_BOXES = value
             check()
     finally:
-        certify.DENSE_BOXES = default
+        fill_module.DENSE_BOXES = default
 
 
 # ----------------------------------------------------------------------------- the set

@@ -8,7 +8,7 @@ maximises R − λC over policies *and* transitions; in a box the inner maximum 
 the greedy fill: start at ``lower`` and give the remaining mass of each block to its
 successors in decreasing order of W (the fill of the certifier's
 :func:`~safe_shield.certify.robust_cost`, which maximises cost instead, and the same
-:class:`~safe_shield.certify.SparseBoxes` does it). The result is a :class:`Vertex`: a
+:class:`~safe_shield.intervals.SparseBoxes` does it). The result is a :class:`Vertex`: a
 deterministic policy with its model, a vertex of the LP's polytope.
 
 Everything is vectorised over states, actions and successors; the only Python loops are over
@@ -28,8 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ..certify import BoxFill, SparseBoxes
-from ..sparse import BoxTable
+from ..intervals import BoxFill, BoxTable, SparseBoxes
 
 __all__ = [
     "MixedModel",
@@ -69,7 +68,7 @@ class Problem:
     - dynamics: ``transitions`` (S, A, S) when known, else ``lower`` and ``upper`` (S, A, S)
       with ``fill_group`` (S,) the block of each successor and ``remaining`` (S, A, G) the
       mass each block receives above ``lower`` (one group: 1 − Σ lower); or the boxes by
-      their support, ``table`` (:class:`~safe_shield.sparse.BoxTable`, with its own blocks
+      their support, ``table`` (:class:`~safe_shield.intervals.BoxTable`, with its own blocks
       and masses), which never builds an (S, A, S) array. ``transitions`` may also be an
       (S·A, S) scipy sparse matrix.
 
@@ -174,7 +173,7 @@ class Problem:
 class Vertex:
     """A deterministic plan: ``actions`` (H, S), the ``start`` distribution (S,), its
     expected ``reward`` and ``cost`` from that start, and the multiplier ``lam`` it is optimal
-    for (inf: the least cost). ``fills[t]`` is the :class:`~safe_shield.certify.BoxFill` of
+    for (inf: the least cost). ``fills[t]`` is the :class:`~safe_shield.intervals.BoxFill` of
     the sorted successors at step t (None where nothing is sorted)."""
 
     actions: np.ndarray

@@ -43,11 +43,11 @@ from .._validation import (
     check_positive_int,
 )
 from ..abstraction import AbstractSafetyModel
-from ..certify import block_sums
 from ..cmdp import TabularCMDP
 from ..confidence import ConfidenceSet
 from ..errors import InfeasibleBoundError, InvalidModelError, SolverError
 from ..evaluation import evaluate
+from ..intervals import block_sums
 from ..lp.status import SolverStatus
 from ..tolerances import DUAL_GAP_RTOL, PROBABILITY_ATOL, cost_scale, cost_slack
 from .induction import MixedModel, Problem, Vertex, distributions, greedy

@@ -1,4 +1,5 @@
-"""Ξ stored by its support: listed successors and one shared rest box per (row, block).
+"""Ξ stored by its support, as built from counts: :class:`BoxTable`, listed successors and
+one shared rest box per (row, block).
 
 A confidence set built from counts gives every successor s' that (s, a) was never seen to
 reach the same box (``[0, u(s, a)]``: the KL, Bernstein and paper bounds depend on the count
@@ -9,37 +10,24 @@ is one block; the tightened set (``docs/design.md §5.3``) has one rest box per 
 for the blocks the row can reach (P̄ > 0) or was seen to reach; every other (row, block)
 has the box [0, 0]. Memory is O(observed entries + S·A·blocks reached), never S²·A.
 
-The certifier and the DP planners read it through
-:meth:`~safe_shield.certify.SparseBoxes.from_parts`; the dense (S, A, S) arrays are built only
-when asked for (:meth:`BoxTable.dense`).
+The certifier and the DP planners read it in the fill-ready layout :meth:`BoxTable.boxes`
+converts it to once (a :class:`~safe_shield.intervals.fill.SparseBoxes`, through its
+``from_parts``); the dense (S, A, S) arrays are built only when asked for
+(:meth:`BoxTable.dense`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
-from .tolerances import BOX_ATOL
+from ..tolerances import BOX_ATOL
+from .blocks import concat_ranges, float_bincount
+from .fill import SparseBoxes
 
-if TYPE_CHECKING:
-    from .certify import SparseBoxes
-
-__all__ = ["BoxTable"]
-
-
-def _fsum(index: np.ndarray, weights: np.ndarray, size: int) -> np.ndarray:
-    """``np.bincount`` with weights, as floats even when ``index`` is empty."""
-    return np.bincount(index, weights, minlength=size).astype(np.float64, copy=False)
-
-
-def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Concatenated ``arange(start, start + count)`` for every (start, count)."""
-    counts = np.asarray(counts, dtype=np.int64)
-    return (np.repeat(np.asarray(starts, dtype=np.int64) - np.cumsum(counts) + counts, counts)
-            + np.arange(counts.sum()))
+__all__ = ["BoxTable", "csr_rows"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,8 +91,8 @@ class BoxTable:
         sums = []
         for entry, shared in ((self.entry_lower, self.pair_lower),
                               (self.entry_upper, self.pair_upper)):
-            total = _fsum(self.entry_row, entry, self.n_rows)
-            total += _fsum(self.pair_row, shared * rest, self.n_rows)
+            total = float_bincount(self.entry_row, entry, self.n_rows)
+            total += float_bincount(self.pair_row, shared * rest, self.n_rows)
             sums.append(total)
         return sums[0], sums[1]
 
@@ -132,12 +120,10 @@ class BoxTable:
     # -- the certifier's and the planners' form ----------------------------------------
 
     def boxes(self) -> SparseBoxes:
-        """The greedy-fill store of these boxes (:class:`~safe_shield.certify.SparseBoxes`;
-        imported late, since the certifier imports the confidence sets), built once."""
+        """The greedy-fill store of these boxes (:class:`~safe_shield.intervals.fill.SparseBoxes`),
+        built once."""
         cached = self.__dict__.get("_boxes")
         if cached is None:
-            from .certify import SparseBoxes
-
             cached = SparseBoxes.from_parts(
                 self.n_rows, self.groups, self.pair_row, self.pair_group, self.pair_lower,
                 self.pair_upper, self.pair_mass, self.entry_row, self.entry_col,
@@ -151,10 +137,9 @@ class BoxTable:
         A successor alone in its block gets its block's mass clipped to its box whatever the
         order: ``fixed`` (S·A, S) CSR holds those probabilities (None if there are none).
         The other successors, ``columns``, are filled in order by ``boxes`` (a
-        :class:`~safe_shield.certify.SparseBoxes` over those columns, None if there are none).
+        :class:`~safe_shield.intervals.fill.SparseBoxes` over those columns, None if there are
+        none).
         """
-        from .certify import SparseBoxes
-
         sizes = self.sizes()
         alone = sizes == 1
         columns = np.flatnonzero(~alone[self.groups])
@@ -220,7 +205,7 @@ class BoxTable:
         abstract_row = phi[row_state] * n_a + np.arange(n_rows) % n_a
         reach = per_abstract[abstract_row] * live_row
         cand_row = np.repeat(np.arange(n_rows), reach)
-        cand_block = bar_block[_ranges(bar_start[abstract_row], reach)]
+        cand_block = bar_block[concat_ranges(bar_start[abstract_row], reach)]
         entry_block = phi[self.entry_col]
         keys = np.unique(np.concatenate([cand_row * n_abstract + cand_block,
                                          self.entry_row * n_abstract + entry_block]))
@@ -232,8 +217,8 @@ class BoxTable:
         n_rest = sizes[pair_block] - listed
         lo_e, up_e = self.entry_lower, self.entry_upper
         lo_r, up_r = rest_l[pair_row], rest_u[pair_row]
-        sum_lower = _fsum(entry_pair, lo_e, n_pairs) + lo_r * n_rest
-        sum_upper = _fsum(entry_pair, up_e, n_pairs) + up_r * n_rest
+        sum_lower = float_bincount(entry_pair, lo_e, n_pairs) + lo_r * n_rest
+        sum_upper = float_bincount(entry_pair, up_e, n_pairs) + up_r * n_rest
         live = live_row[pair_row]
         broken = live & ((sum_lower > mass + BOX_ATOL) | (sum_upper < mass - BOX_ATOL))
         if broken.any():  # the data contradict P̄ there: keep only the block's sum
