@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from .confidence import TransitionCounts
 from .errors import InvalidModelError, InvalidPolicyError, InvalidStateError
-
-if TYPE_CHECKING:
-    from .confidence import TransitionCounts
 
 __all__ = [
     "checked",
@@ -95,8 +93,6 @@ def integer_array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarra
 def counts(name: str, value: object, n_states: int, n_actions: int) -> TransitionCounts:
     """``value`` (a :meth:`TransitionCounts.state_dict`) as the counts it describes, over
     ``n_states`` states and ``n_actions`` actions, validated as at construction."""
-    from .confidence import TransitionCounts
-
     fields(name, value, ("shape", "rows", "cols", "values", "reward_sum", "cost_sum",
                          "terminal", "episodes"))
     restored = checked(name, TransitionCounts.from_state_dict, value)

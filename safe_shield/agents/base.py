@@ -15,7 +15,8 @@ import numpy as np
 
 from .._state import checked, fields, integer, integer_array, rng_state
 from .._state import counts as saved_counts
-from ..confidence import ConfidenceSet, TransitionCounts
+from ..confidence import TransitionCounts
+from ..confidence_set import ConfidenceSet
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import InvalidStateError
 from ..policy import as_time_dependent, sample

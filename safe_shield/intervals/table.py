@@ -175,6 +175,33 @@ class BoxTable:
                 self.entry_lower[keep_entry], self.entry_upper[keep_entry])
         return fixed, columns, boxes
 
+    # -- pinned rows ---------------------------------------------------------------------
+
+    def pinned(self, terminal: np.ndarray) -> BoxTable:
+        """These boxes with the rows of ``terminal`` states pinned to their self-loop (one
+        block, before any tightening)."""
+        n_a = self.n_actions
+        if self.tight or self.n_groups != 1:
+            raise ValueError("terminal rows are pinned before a set is tightened")
+        dead_rows = np.flatnonzero(np.repeat(terminal, n_a))
+        keep = ~np.isin(self.entry_row, dead_rows)
+        rows = np.concatenate([self.entry_row[keep], dead_rows])
+        cols = np.concatenate([self.entry_col[keep], dead_rows // n_a])
+        order = np.lexsort((cols, rows))
+        ones = np.ones(dead_rows.size)
+
+        def entries(values: np.ndarray | None, pins: np.ndarray) -> np.ndarray | None:
+            return None if values is None else np.concatenate([values[keep], pins])[order]
+
+        pair_dead = np.isin(self.pair_row, dead_rows)
+        zero_dead = lambda arr: None if arr is None else np.where(pair_dead, 0.0, arr)  # noqa: E731
+        return BoxTable(
+            self.n_states, n_a, self.groups, 1, rows[order], cols[order],
+            entries(self.entry_lower, ones), entries(self.entry_upper, ones),
+            entries(self.entry_estimate, ones), self.pair_row, self.pair_group,
+            zero_dead(self.pair_lower), zero_dead(self.pair_upper), self.pair_mass,
+            zero_dead(self.pair_estimate))
+
     # -- the tightening ------------------------------------------------------------------
 
     def tightened(self, phi: np.ndarray, block_mass: np.ndarray,

@@ -22,7 +22,8 @@ import numpy as np
 from .._io import read_sealed_data, write_sealed_data
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
-from ..confidence import ConfidenceSet, TransitionCounts
+from ..confidence import TransitionCounts
+from ..confidence_set import ConfidenceSet
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import (
     DamagedFileError,
