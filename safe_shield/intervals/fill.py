@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .blocks import block_sums, float_bincount
+from .blocks import block_sums, concat_ranges, float_bincount
 from .kernels import _add_rows, _clip, _Explicit, _Flat, _floor_ratio, _Padded, _runs
 
 __all__ = ["DENSE_BOXES", "FREE_MATRIX", "MAX_EXPLICIT", "BoxFill", "SparseBoxes", "dense_boxes"]
@@ -207,8 +207,7 @@ class SparseBoxes:
             rem = np.zeros((chosen.size, n_groups))
             counts = starts[chosen + 1] - starts[chosen]
             at = np.repeat(np.arange(chosen.size), counts)
-            mine = (np.repeat(starts[chosen] - np.cumsum(counts) + counts, counts)
-                    + np.arange(counts.sum()))
+            mine = concat_ranges(starts[chosen], counts)
             low[at, pair_group[mine]] = rest_lower[mine]
             up[at, pair_group[mine]] = rest_upper[mine]
             rem[at, pair_group[mine]] = remaining[mine]

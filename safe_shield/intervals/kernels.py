@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blocks import float_bincount
+from .blocks import concat_ranges, float_bincount
 
 #: Runs of rest successors up to this long are summed from a padded (pair, run, position)
 #: table; with longer runs the positions are listed one by one.
@@ -72,8 +72,7 @@ class _Flat:
         length = stop - start
         short = (length > 0) & (length <= LONG_RUN)
         counts = length[short]
-        pos = (np.repeat(start[short] - np.cumsum(counts) + counts, counts)
-               + np.arange(counts.sum()))
+        pos = concat_ranges(start[short], counts)
         has_part = part > 0
         long = length > LONG_RUN
         return cls(np.concatenate([np.repeat(pair[short], counts), pair[has_part]]),
@@ -114,8 +113,7 @@ class _Flat:
     def entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every (pair, position, weight), the long runs spelled out."""
         counts = self.long_stop - self.long_start
-        pos = (np.repeat(self.long_start - np.cumsum(counts) + counts, counts)
-               + np.arange(counts.sum()))
+        pos = concat_ranges(self.long_start, counts)
         return (np.concatenate([self.pair, np.repeat(self.long_pair, counts)]),
                 np.concatenate([self.pos, pos]),
                 np.concatenate([self.weight, np.repeat(self.long_weight, counts)]))
