@@ -1,4 +1,5 @@
-"""The shield's decision at ``reset``: which policy the episode executes (``docs/design.md §6``).
+"""The shield's decision at ``reset``: which policy the episode executes (``docs/design.md §6``),
+its :class:`EpisodeMode`.
 
 :func:`decide` is pure: given the provider's proposal and its certificate, the fallback π_A
 with its exact cost, the bound ĉ and whether mixing is on, it returns the frozen
@@ -26,15 +27,30 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
 from ..certify import Certificate
 from ..cmdp import TabularCMDP
 from ..evaluation import EvaluationCache
-from .report import EpisodeMode
 
-__all__ = ["EpisodePlan", "decide", "evaluate_mixture", "mixture_components"]
+__all__ = ["EpisodeMode", "EpisodePlan", "decide", "evaluate_mixture", "mixture_components"]
+
+
+class EpisodeMode(str, Enum):
+    """Which policy an episode executes; compares equal to its value (``"certified"`` ...)."""
+
+    #: The provider's policy, certified: worst case <= ĉ over Ξ.
+    CERTIFIED = "certified"
+    #: The fallback π_A (the provider's policy was not certified, or there was none).
+    FALLBACK = "fallback"
+    #: The uncertified provider policy, drawn by the mixing lottery (``mixing=True``, the
+    #: default).
+    MIXED = "mixed"
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True, eq=False)

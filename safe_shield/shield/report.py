@@ -1,4 +1,4 @@
-"""What the shield reports: the episode mode, ``info["shield"]`` and the lifetime statistics.
+"""What the shield reports: ``info["shield"]`` and the lifetime statistics.
 
 :class:`EpisodeReport` is the one place ``info["shield"]`` is built: at ``reset`` the episode's
 keys (``mode``, ``worst_case_cost``, ``caller_worst_case_cost``, ``cost_bound``,
@@ -12,28 +12,11 @@ has found the stated model wrong (``guarantee_void``, ``void_episodes``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from .decision import EpisodePlan
+from .decision import EpisodeMode, EpisodePlan
 
-__all__ = ["EpisodeMode", "EpisodeReport", "ShieldStatistics", "StepReport"]
-
-
-class EpisodeMode(str, Enum):
-    """Which policy an episode executes; compares equal to its value (``"certified"`` ...)."""
-
-    #: The provider's policy, certified: worst case <= ĉ over Ξ.
-    CERTIFIED = "certified"
-    #: The fallback π_A (the provider's policy was not certified, or there was none).
-    FALLBACK = "fallback"
-    #: The uncertified provider policy, drawn by the mixing lottery (``mixing=True``, the
-    #: default).
-    MIXED = "mixed"
-
-    def __str__(self) -> str:
-        return self.value
+__all__ = ["EpisodeReport", "ShieldStatistics", "StepReport"]
 
 
 @dataclass(frozen=True, slots=True)

@@ -39,11 +39,11 @@ from ..monitor import MismatchMonitor, ModelMismatchWarning
 from ..policy import as_time_dependent, sample
 from .boundary import checked_distribution, checked_initial, checked_step
 from .coupling import couple
-from .decision import EpisodePlan, decide
+from .decision import EpisodeMode, EpisodePlan, decide
 from .fallback import FALLBACKS, ProviderOffer, make_fallback
 from .persistence import checked_state as _checked_state
 from .provider import PolicyProvider, check_provider
-from .report import EpisodeMode, EpisodeReport, ShieldStatistics, StepReport
+from .report import EpisodeReport, ShieldStatistics, StepReport
 from .spaces import StateIndex, check_action_space, episode_horizon
 from .trust import (
     Trust,
