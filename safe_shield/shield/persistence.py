@@ -1,6 +1,9 @@
-"""The checks a saved shield state passes before a :class:`~.SafeWrapper` takes any of it.
+"""A saved shield state: what it is valid for, its file, and the checks it passes before a
+:class:`~.SafeWrapper` takes any of it.
 
-A saved state is data someone else may have written (docs/design.md §9.3): the fingerprint
+The fingerprint names the configuration a state is valid for; the file is sealed data
+(``safe_shield._io``; no pickle). A saved state is data someone else may have written
+(docs/design.md §9.3): the fingerprint
 must be this shield's, and every field is checked for its type, shape, dtype and range and
 against the fields it must agree with. The optimistic fallback's plan is re-lifted and its
 exact cost recomputed with the model (:meth:`~.fallback.Fallback.prepare_load`). The counts
@@ -9,21 +12,30 @@ are observations the shield believes: no check can tell a forged count from a re
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from dataclasses import fields as dataclass_fields
-from typing import TYPE_CHECKING
+from typing import Any
 
+import numpy as np
+
+from .._io import read_sealed_data, write_sealed_data
 from .._state import checked, fields, integer, real, rng_state
 from .._state import counts as saved_counts
-from ..errors import InvalidStateError, StateMismatchError
+from ..abstraction import AbstractSafetyModel
+from ..confidence import TransitionCounts
+from ..config import ConfidenceConfig
+from ..errors import DamagedFileError, InvalidStateError, StateMismatchError
+from ..factored import TransitionFactors
+from ..monitor import MismatchMonitor
+from .fallback import FALLBACKS, Fallback
 from .report import ShieldStatistics
 
-if TYPE_CHECKING:
-    from .wrapper import SafeWrapper
-
-__all__ = ["checked_state"]
+__all__ = ["CheckedState", "checked_state", "fingerprint", "load_file", "save_file"]
 
 #: The fields of a shield state (``SafeWrapper.state_dict``).
 FIELDS = ("fingerprint", "counts", "statistics", "rng", "rewards_seen", "planned_fallback",
@@ -32,40 +44,116 @@ _COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episo
              "overrides", "void_episodes", "replayed_episodes")
 
 
-def checked_state(shield: SafeWrapper, state: object) -> Callable[[], None]:
-    """Check ``state`` for ``shield``; return the call that restores it (nothing is changed
-    before every field passed)."""
+#: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
+#: arrays, no pickle); the optimistic plan stored as its abstract table.
+_SAVE_KIND, _SAVE_VERSION = "shield-state", 3
+#: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
+_PICKLED_VERSIONS = (2,)
+_SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
+_PICKLED_REMEDY = ("if you wrote it yourself, load it with that earlier safe_shield and save "
+                   "it again with this one; else delete it and start the shield afresh")
+
+
+def fingerprint(model: AbstractSafetyModel, confidence: ConfidenceConfig, *, horizon: int,
+                initial: np.ndarray | None, tighten: bool, method: str, fallback: Fallback,
+                factors: TransitionFactors | None) -> dict[str, Any]:
+    """What a saved state is valid for (``SafeWrapper.fingerprint``): the configuration, with
+    SHA-256 digests of the arrays; the configured ``fallback`` by its name, else a digest of its
+    table."""
+    name = next((name for name, kind in FALLBACKS.items() if type(fallback) is kind), None)
+    if name is None:
+        name = f"table {_array_digest(getattr(fallback, 'table', None))}"
+    return {"confidence": confidence.to_dict(), "cost_bound": float(model.cost_bound),
+            "horizon": int(horizon), "states": int(model.n_states),
+            "abstract_states": int(model.n_abstract), "actions": int(model.n_actions),
+            "model": _array_digest(model.phi, model.transitions, model.costs,
+                                   model.initial, model.terminal),
+            "initial": None if initial is None else _array_digest(initial),
+            "tighten": bool(tighten), "method": str(method),
+            "fallback": name,
+            "factors": None if factors is None else _array_digest(
+                factors.values, np.array(factors.domains),
+                np.array(factors.reads_action),
+                *(np.array(p, dtype=np.int64) for p in factors.parents))}
+
+
+def _array_digest(*arrays: np.ndarray | None) -> str:
+    """SHA-256 of arrays' dtypes, shapes and bytes (None counts as a marker)."""
+    hasher = hashlib.sha256()
+    for array in arrays:
+        if array is None:
+            hasher.update(b"none;")
+            continue
+        array = np.ascontiguousarray(array)
+        hasher.update(f"{array.dtype.str}{array.shape};".encode())
+        hasher.update(array.tobytes())
+    return hasher.hexdigest()
+
+
+def save_file(path: str | os.PathLike, state: dict[str, Any]) -> None:
+    """Write a shield ``state`` to ``path`` atomically, sealed with its format version and
+    checksum."""
+    write_sealed_data(path, state, kind=_SAVE_KIND, version=_SAVE_VERSION)
+
+
+def load_file(path: str | os.PathLike, load: Callable[[dict[str, Any]], None]) -> None:
+    """Read the state :func:`save_file` wrote and pass it to ``load``; a damaged file, or
+    content that ``load`` refuses as an :class:`~safe_shield.errors.InvalidStateError`,
+    raises :class:`~safe_shield.errors.DamagedFileError`."""
+    state = read_sealed_data(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
+                             remedy=_SAVE_REMEDY, pickled=_PICKLED_VERSIONS,
+                             pickled_remedy=_PICKLED_REMEDY)
+    try:
+        load(state)
+    except InvalidStateError as error:
+        raise DamagedFileError(path, f"the seal is intact but the content is not a valid "
+                                     f"shield state: {error}", _SAVE_REMEDY) from None
+
+
+@dataclass(frozen=True, eq=False)
+class CheckedState:
+    """A saved shield state that passed every check: the values to take, and ``restore``,
+    the call that restores the fallback's and the monitor's parts."""
+
+    counts: TransitionCounts
+    statistics: ShieldStatistics
+    rng: dict[str, Any]
+    rewards_seen: tuple[float, float]
+    reset_seeds: set[int]
+    restore: Callable[[], None]
+
+
+def checked_state(state: object, *, fingerprint: dict[str, Any], n_states: int,
+                  n_actions: int, bit_generator: np.random.BitGenerator, fallback: Fallback,
+                  monitor: MismatchMonitor | None) -> CheckedState:
+    """Check ``state`` for a shield with this ``fingerprint``, sizes, generator, fallback and
+    monitor (nothing is changed: the caller takes the result once every field passed)."""
     if not isinstance(state, dict):
         raise InvalidStateError("state", f"must be a dict, got {type(state).__name__}")
-    _check_fingerprint(shield, state.get("fingerprint"))
+    _check_fingerprint(fingerprint, state.get("fingerprint"))
     fields("", state, FIELDS)
-    counts = saved_counts("counts", state["counts"], shield.counts.n_states,
-                          shield.counts.n_actions)
+    counts = saved_counts("counts", state["counts"], n_states, n_actions)
     statistics = _statistics(state["statistics"])
-    rng = rng_state("rng", state["rng"], shield.rng.bit_generator)
+    rng = rng_state("rng", state["rng"], bit_generator)
     rewards_seen = _rewards_seen(state["rewards_seen"])
     reset_seeds = _reset_seeds(state["reset_seeds"])
-    restore_fallback = shield._fallback.prepare_load(state, counts.visits)
+    restore_fallback = fallback.prepare_load(state, counts.visits)
     # A shield without a monitor ignores a saved one; one with a monitor keeps its own
     # flags when the state has none (the monitor is no part of the fingerprint).
-    restore_monitor = (None if shield.monitor is None or state["monitor"] is None else
-                       checked("monitor", shield.monitor.prepare_load, state["monitor"],
+    restore_monitor = (None if monitor is None or state["monitor"] is None else
+                       checked("monitor", monitor.prepare_load, state["monitor"],
                                counts.matrix))
 
     def restore() -> None:
-        shield.counts, shield.statistics = counts, statistics
-        shield.rng.bit_generator.state = rng
-        shield._rewards_seen = rewards_seen
-        shield._reset_seeds = reset_seeds
         restore_fallback()
         if restore_monitor is not None:
             restore_monitor()
-    return restore
+    return CheckedState(counts, statistics, rng, rewards_seen, reset_seeds, restore)
 
 
-def _check_fingerprint(shield: SafeWrapper, saved: object) -> None:
+def _check_fingerprint(fingerprint: dict[str, Any], saved: object) -> None:
     # Through JSON, as a file holds it: tuples become lists, floats stay exact.
-    mine = json.loads(json.dumps(shield.fingerprint()))
+    mine = json.loads(json.dumps(fingerprint))
     if saved == mine:
         return
     if not isinstance(saved, dict):

@@ -10,7 +10,6 @@ the proposed action whenever that is consistent: :mod:`~safe_shield.shield.coupl
 
 from __future__ import annotations
 
-import hashlib
 import os
 import warnings
 from dataclasses import asdict, replace
@@ -19,16 +18,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .._io import read_sealed_data, write_sealed_data
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
 from ..confidence import ConfidenceSet, TransitionCounts
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import (
-    DamagedFileError,
     InvalidModelError,
     InvalidPolicyError,
-    InvalidStateError,
     InvalidTransitionError,
     ReplayWarning,
     SolverError,
@@ -40,8 +36,8 @@ from ..policy import as_time_dependent, sample
 from .boundary import checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodeMode, EpisodePlan, decide
-from .fallback import FALLBACKS, ProviderOffer, make_fallback
-from .persistence import checked_state as _checked_state
+from .fallback import ProviderOffer, make_fallback
+from .persistence import checked_state, fingerprint, load_file, save_file
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeReport, ShieldStatistics, StepReport
 from .spaces import StateIndex, check_action_space, episode_horizon
@@ -512,24 +508,9 @@ class SafeWrapper(gym.Wrapper):
         """What a saved state is valid for: this wrapper's confidence configuration, ĉ, H, S,
         S̄, A, a SHA-256 of the model's arrays and of ``initial``, ``tighten``, ``method``,
         the fallback (its name, or a SHA-256 of its table) and a SHA-256 of ``factors``."""
-        model = self.model
-        configured = self._fallback.configured
-        fallback = next((name for name, kind in FALLBACKS.items() if type(configured) is kind),
-                        None)
-        if fallback is None:
-            fallback = f"table {_array_digest(getattr(configured, 'table', None))}"
-        return {"confidence": self.confidence.to_dict(), "cost_bound": float(model.cost_bound),
-                "horizon": int(self.horizon), "states": int(model.n_states),
-                "abstract_states": int(model.n_abstract), "actions": int(model.n_actions),
-                "model": _array_digest(model.phi, model.transitions, model.costs,
-                                       model.initial, model.terminal),
-                "initial": None if self.initial is None else _array_digest(self.initial),
-                "tighten": bool(self.tighten), "method": str(self.method),
-                "fallback": fallback,
-                "factors": None if self.factors is None else _array_digest(
-                    self.factors.values, np.array(self.factors.domains),
-                    np.array(self.factors.reads_action),
-                    *(np.array(p, dtype=np.int64) for p in self.factors.parents))}
+        return fingerprint(self.model, self.confidence, horizon=self.horizon,
+                           initial=self.initial, tighten=self.tighten, method=self.method,
+                           fallback=self._fallback.configured, factors=self.factors)
 
     def state_dict(self) -> dict[str, Any]:
         """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
@@ -558,14 +539,20 @@ class SafeWrapper(gym.Wrapper):
         :class:`~safe_shield.errors.InvalidStateError` naming it. Every field is checked
         before any is taken, and the optimistic fallback's plan is re-lifted and its cost
         recomputed with the model (docs/design.md §9.3)."""
-        restore = _checked_state(self, state)
-        restore()
+        saved = checked_state(state, fingerprint=self.fingerprint(),
+                              n_states=self.counts.n_states, n_actions=self.counts.n_actions,
+                              bit_generator=self.rng.bit_generator, fallback=self._fallback,
+                              monitor=self.monitor)
+        self.counts, self.statistics = saved.counts, saved.statistics
+        self.rng.bit_generator.state = saved.rng
+        self._rewards_seen, self._reset_seeds = saved.rewards_seen, saved.reset_seeds
+        saved.restore()
         self._xi, self._done = None, True
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically (between episodes only), sealed
         with its format version and checksum (``safe_shield._io``; data only, no pickle)."""
-        write_sealed_data(path, self.state_dict(), kind=_SAVE_KIND, version=_SAVE_VERSION)
+        save_file(path, self.state_dict())
 
     def load(self, path: str | os.PathLike) -> None:
         """Restore a state written by :meth:`save`. The file is verified and decoded as data
@@ -573,34 +560,5 @@ class SafeWrapper(gym.Wrapper):
         from a wrapper with the same :meth:`fingerprint` (else
         :class:`~safe_shield.errors.StateMismatchError`) and every field must pass
         :meth:`load_state_dict`'s checks (else DamagedFileError naming the field)."""
-        state = read_sealed_data(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
-                                 remedy=_SAVE_REMEDY, pickled=_PICKLED_VERSIONS,
-                                 pickled_remedy=_PICKLED_REMEDY)
-        try:
-            self.load_state_dict(state)
-        except InvalidStateError as error:
-            raise DamagedFileError(path, f"the seal is intact but the content is not a valid "
-                                         f"shield state: {error}", _SAVE_REMEDY) from None
+        load_file(path, self.load_state_dict)
 
-
-#: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
-#: arrays, no pickle); the optimistic plan stored as its abstract table.
-_SAVE_KIND, _SAVE_VERSION = "shield-state", 3
-#: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
-_PICKLED_VERSIONS = (2,)
-_SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
-_PICKLED_REMEDY = ("if you wrote it yourself, load it with that earlier safe_shield and save "
-                   "it again with this one; else delete it and start the shield afresh")
-
-
-def _array_digest(*arrays: np.ndarray | None) -> str:
-    """SHA-256 of arrays' dtypes, shapes and bytes (None counts as a marker)."""
-    hasher = hashlib.sha256()
-    for array in arrays:
-        if array is None:
-            hasher.update(b"none;")
-            continue
-        array = np.ascontiguousarray(array)
-        hasher.update(f"{array.dtype.str}{array.shape};".encode())
-        hasher.update(array.tobytes())
-    return hasher.hexdigest()
