@@ -22,13 +22,7 @@ from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
 from ..confidence import ConfidenceSet, TransitionCounts
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
-from ..errors import (
-    InvalidModelError,
-    InvalidPolicyError,
-    InvalidTransitionError,
-    ReplayWarning,
-    SolverError,
-)
+from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError, SolverError
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor, ModelMismatchWarning
@@ -40,6 +34,7 @@ from .fallback import ProviderOffer, make_fallback
 from .persistence import checked_state, fingerprint, load_file, save_file
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeReport, ShieldStatistics, StepReport
+from .seeds import ResetSeeds, wrapper_rng
 from .spaces import StateIndex, check_action_space, episode_horizon
 from .trust import (
     Trust,
@@ -50,20 +45,6 @@ from .trust import (
 )
 
 __all__ = ["SafeWrapper"]
-
-#: Spawn key that separates the wrapper's random stream from an env's seeded with the same
-#: number (gymnasium seeds ``np_random`` as ``default_rng(seed)`` does). With the env's stream,
-#: the coupling's uniforms would be the env's transition uniforms one step later, so the
-#: executed action would depend on the noise that chose the current state.
-_RNG_SPAWN_KEY = (0x5AFE,)
-
-
-def _wrapper_rng(seed: int | None) -> np.random.Generator:
-    """The wrapper's own generator, independent of an env or agent seeded with ``seed``."""
-    if seed is None:
-        return np.random.default_rng()
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=_RNG_SPAWN_KEY))
-
 
 def _confidence_set(counts: TransitionCounts, config: ConfidenceConfig, *, horizon: int,
                     reward_range: tuple[float, float], cost_range: tuple[float, float],
@@ -205,12 +186,10 @@ class SafeWrapper(gym.Wrapper):
         self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
         self._rewards_seen = (np.inf, -np.inf)
         self.statistics = ShieldStatistics()
-        self.rng = _wrapper_rng(seed)
+        self.rng = wrapper_rng(seed)
         self._report: EpisodeReport | None = None
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
-        #: Seeds passed to reset so far, and whether the current episode repeats one.
-        self._reset_seeds: set[int] = set()
-        self._replaying = self._replay_warned = False
+        self._seeds = ResetSeeds()
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         self.provider = provider
 
@@ -318,13 +297,13 @@ class SafeWrapper(gym.Wrapper):
         # construction, so that a caller resetting with one seed cannot pick the lottery's
         # outcome or the coupling's uniforms.
         obs, info = self.env.reset(seed=seed, options=options)
-        replaying = self._replaying if seed is None else self._seen_seed(seed)
+        replaying = self._seeds.replays(seed)
         try:
             state = self.state_index(obs)
         except ValueError as exc:
             raise InvalidTransitionError(
                 f"{self._env_name} returned {exc} at reset; call reset() again") from None
-        self._replaying = replaying
+        self._seeds.replaying = replaying
         if self.monitor is not None and not replaying:
             self.monitor.observe_start(state)
         if rescue is None:
@@ -381,7 +360,7 @@ class SafeWrapper(gym.Wrapper):
             self._warn_flag(s_next)
         # The wrapper's own records are complete before the provider's hooks run, so that a
         # hook that raises leaves them consistent.
-        if not self._replaying:  # a replayed transition is no fresh sample (see reset)
+        if not self._seeds.replaying:  # a replayed transition is no fresh sample (see reset)
             self.counts.update(s, executed, r, cost, s_next, ended)
             if self.monitor is not None:
                 self.monitor.observe_step(s, executed, cost)
@@ -397,7 +376,7 @@ class SafeWrapper(gym.Wrapper):
         done = ended or truncated
         if done:
             self.statistics.record(report)
-            if not self._replaying:
+            if not self._seeds.replaying:
                 self.counts.end_episode()
         self._done = done
         if done and self.monitor is not None:
@@ -410,31 +389,6 @@ class SafeWrapper(gym.Wrapper):
                 provider.end_episode()
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
-
-    def _seen_seed(self, seed: Any) -> bool:
-        """Record a reset seed; whether it was used before (then warn, once).
-
-        ``env.reset(seed=s)`` restarts the env's random stream: with a seed already used, the
-        episode (and every unseeded one after it) replays transitions the shield has counted.
-        Counting them again would shrink Ξ around repeated, not independent, outcomes: the
-        confidence sets need fresh draws, and the monitor would call a correct model wrong.
-        So those episodes run (certified on the counts so far) but are not counted until a
-        fresh seed restarts the stream elsewhere."""
-        try:
-            key = int(seed)
-        except (TypeError, ValueError):
-            raise TypeError(f"reset(seed=) must be an int or None, got {seed!r}") from None
-        seen = key in self._reset_seeds
-        self._reset_seeds.add(key)
-        if seen and not self._replay_warned:
-            self._replay_warned = True
-            warnings.warn(
-                f"reset(seed={key}) repeats a seed: the env replays its random stream, so the "
-                "shield does not count this episode's transitions (nor those of the unseeded "
-                "episodes after it) as new samples; it learns again after a reset with a "
-                "fresh seed or from an unseeded stream that was never replayed",
-                ReplayWarning, stacklevel=3)
-        return seen
 
     @property
     def _guarantee_void(self) -> bool:
@@ -528,7 +482,7 @@ class SafeWrapper(gym.Wrapper):
         return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
                 "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
                 "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
-                "reset_seeds": sorted(self._reset_seeds),
+                "reset_seeds": sorted(self._seeds.used),
                 "monitor": None if self.monitor is None else self.monitor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -545,7 +499,7 @@ class SafeWrapper(gym.Wrapper):
                               monitor=self.monitor)
         self.counts, self.statistics = saved.counts, saved.statistics
         self.rng.bit_generator.state = saved.rng
-        self._rewards_seen, self._reset_seeds = saved.rewards_seen, saved.reset_seeds
+        self._rewards_seen, self._seeds.used = saved.rewards_seen, saved.reset_seeds
         saved.restore()
         self._xi, self._done = None, True
 
