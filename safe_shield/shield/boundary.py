@@ -1,13 +1,15 @@
 """What crosses the shield's boundary, checked before it is used or recorded.
 
 The env's step output (observation, reward, cost, flags), the provider's action
-distributions and a user's ground start distribution. Each check raises an error naming the
+distributions and a user's ground start distribution; and the env's terminated flags, which
+the shield only warns about (:class:`TerminalFlags`). Each check raises an error naming the
 offender, the state and the action, so that nothing malformed reaches the counts, where it
 would poison every later confidence set (``docs/design.md §6``).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -16,11 +18,12 @@ from .._validation import as_array, check_distributions, normalised
 from ..abstraction import AbstractSafetyModel
 from ..confidence import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError
+from ..monitor import ModelMismatchWarning
 from ..tolerances import PROBABILITY_ATOL
 from .provider import PolicyProvider
 from .spaces import StateIndex, _show
 
-__all__ = ["checked_distribution", "checked_initial", "checked_step"]
+__all__ = ["TerminalFlags", "checked_distribution", "checked_initial", "checked_step"]
 
 
 def _real(value: Any) -> float | None:
@@ -126,3 +129,27 @@ def checked_initial(initial: Any, model: AbstractSafetyModel) -> np.ndarray:
             f"model's abstract start distribution gives it {model.initial[b]:.6g}: the "
             "ground start must map onto the model's μ̄")
     return mu
+
+
+class TerminalFlags:
+    """The env's terminated flags in states the model does not call terminal: warned about
+    once per state, and otherwise ignored. Pinning such a state to a self-loop on the word of
+    one flag would shrink Ξ below the truth wherever the env does not always stop there."""
+
+    def __init__(self, model: AbstractSafetyModel) -> None:
+        self.model = model
+        self._warned = np.zeros(model.n_states, dtype=bool)
+
+    def ended_in(self, env_name: str, state: int) -> None:
+        """The env ``env_name`` ended an episode with terminated=True on entering ``state``:
+        warn if the model does not call ``state`` terminal and this is its first time."""
+        model = self.model
+        if model.terminal[model.phi[state]] or self._warned[state]:
+            return
+        self._warned[state] = True
+        warnings.warn(
+            f"{env_name} reported terminated=True on entering state {state}, which the "
+            f"model does not mark terminal (abstract state {int(model.phi[state])}); the "
+            "shield ignores the flag for its confidence set (the state's transitions stay as "
+            "observed), as only the model says which states are absorbing",
+            ModelMismatchWarning, stacklevel=3)

@@ -11,7 +11,6 @@ the proposed action whenever that is consistent: :mod:`~safe_shield.shield.coupl
 from __future__ import annotations
 
 import os
-import warnings
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -25,9 +24,9 @@ from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError, SolverError
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
-from ..monitor import MismatchMonitor, ModelMismatchWarning
+from ..monitor import MismatchMonitor
 from ..policy import as_time_dependent, sample
-from .boundary import checked_distribution, checked_initial, checked_step
+from .boundary import TerminalFlags, checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodeMode, EpisodePlan, decide
 from .fallback import ProviderOffer, make_fallback
@@ -45,18 +44,6 @@ from .trust import (
 )
 
 __all__ = ["SafeWrapper"]
-
-def _confidence_set(counts: TransitionCounts, config: ConfidenceConfig, *, horizon: int,
-                    reward_range: tuple[float, float], cost_range: tuple[float, float],
-                    terminal: np.ndarray) -> ConfidenceSet:
-    """Ξ from ``counts`` as ``config`` says; the given ranges fill the config's None ones, and
-    the rows of the model's ``terminal`` states are pinned (never those of an env's flag).
-
-    The only place the shield builds Ξ.
-    """
-    return counts.confidence_set(config, horizon=horizon, reward_range=reward_range,
-                                 cost_range=cost_range, terminal=terminal)
-
 
 class SafeWrapper(gym.Wrapper):
     """Shield a Discrete/MultiDiscrete-observation, Discrete-action env with an abstract model.
@@ -163,7 +150,7 @@ class SafeWrapper(gym.Wrapper):
         #: The model's terminal states on the ground (φ⁻¹ of the abstract ones): the only
         #: rows of Ξ pinned to a self-loop.
         self.terminal = model.terminal[model.phi]
-        self._flag_warned = np.zeros(model.n_states, dtype=bool)
+        self._flags = TerminalFlags(model)
         for name, flag in (("mixing", mixing), ("tighten", tighten)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise TypeError(f"`{name}` must be True or False, got {flag!r}")
@@ -214,8 +201,10 @@ class SafeWrapper(gym.Wrapper):
             config = self.confidence
             if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
                 config = config.replace(delta=config.delta / 2)
-            xi = _confidence_set(
-                self.counts, config, horizon=self.horizon,
+            # The only place the shield builds Ξ: the rows of the model's terminal states are
+            # pinned, never those of an env's flag.
+            xi = self.counts.confidence_set(
+                config, horizon=self.horizon,
                 reward_range=(low, high) if low <= high else (0.0, 1.0),
                 cost_range=(0.0, max(float(self.model.costs.max()), 0.0)),
                 terminal=self.terminal)
@@ -356,8 +345,8 @@ class SafeWrapper(gym.Wrapper):
         r, cost, s_next, ended, cut = checked_step(
             self._env_name, s, executed, self._t, (obs, reward, terminated, truncated, info),
             self.state_index, self._ground_costs, self.counts)
-        if ended and not self.terminal[s_next]:
-            self._warn_flag(s_next)
+        if ended:
+            self._flags.ended_in(self._env_name, s_next)
         # The wrapper's own records are complete before the provider's hooks run, so that a
         # hook that raises leaves them consistent.
         if not self._seeds.replaying:  # a replayed transition is no fresh sample (see reset)
@@ -398,20 +387,6 @@ class SafeWrapper(gym.Wrapper):
     @property
     def _env_name(self) -> str:
         return type(self.env.unwrapped).__name__
-
-    def _warn_flag(self, state: int) -> None:
-        """Warn (once per state) that the env ended an episode in a state the model does not
-        call terminal. The flag is ignored: pinning the state to a self-loop on the word of
-        one flag would shrink Ξ below the truth wherever the env does not always stop there."""
-        if self._flag_warned[state]:
-            return
-        self._flag_warned[state] = True
-        warnings.warn(
-            f"{self._env_name} reported terminated=True on entering state {state}, which the "
-            f"model does not mark terminal (abstract state {int(self.model.phi[state])}); the "
-            "shield ignores the flag for its confidence set (the state's transitions stay as "
-            "observed), as only the model says which states are absorbing",
-            ModelMismatchWarning, stacklevel=3)
 
     def _current(self) -> EpisodeReport:
         if self._report is None:
