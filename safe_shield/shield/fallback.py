@@ -84,10 +84,6 @@ class Fallback(ABC):
                                               "fallback keeps no plan")
         return lambda: None
 
-    def load_state_dict(self, state: dict[str, Any], visits: np.ndarray | None = None) -> None:
-        """Restore :meth:`state_dict`, every field checked first (:meth:`prepare_load`)."""
-        self.prepare_load(state, visits)()
-
 
 def _exact_cost(model: AbstractSafetyModel, table: np.ndarray) -> tuple[np.ndarray, float]:
     """``table`` as (H, S̄, A) and its exact cost (the same on every model, Theorem 4.1)."""

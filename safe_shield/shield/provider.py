@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from ..certify import Certificate
+from ..certify import Certificate
 
 __all__ = ["Certifier", "PolicyProvider", "check_provider"]
 
 #: A worst-case test: a ground policy (H, S, A) in, its :class:`~safe_shield.certify.Certificate`
 #: out. The shield passes its own (over the transitions it observed) to the provider.
-Certifier = Callable[[np.ndarray], "Certificate"]
+Certifier = Callable[[np.ndarray], Certificate]
 
 
 class PolicyProvider:
