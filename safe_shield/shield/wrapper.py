@@ -10,41 +10,31 @@ the proposed action whenever that is consistent: :mod:`~safe_shield.shield.coupl
 
 from __future__ import annotations
 
-import hashlib
 import os
-import warnings
 from dataclasses import asdict, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from .._io import read_sealed_data, write_sealed_data
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
 from ..confidence import TransitionCounts
 from ..confidence_set import ConfidenceSet
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
-from ..errors import (
-    DamagedFileError,
-    InvalidModelError,
-    InvalidPolicyError,
-    InvalidStateError,
-    InvalidTransitionError,
-    ReplayWarning,
-    SolverError,
-)
+from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError, SolverError
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
-from ..monitor import MismatchMonitor, ModelMismatchWarning
+from ..monitor import MismatchMonitor
 from ..policy import as_time_dependent, sample
-from .boundary import checked_distribution, checked_initial, checked_step
+from .boundary import TerminalFlags, checked_distribution, checked_initial, checked_step
 from .coupling import couple
-from .decision import EpisodePlan, decide
-from .fallback import FALLBACKS, ProviderOffer, make_fallback
-from .persistence import checked_state as _checked_state
+from .decision import EpisodeMode, EpisodePlan, decide
+from .fallback import ProviderOffer, make_fallback
+from .persistence import checked_state, fingerprint, load_file, save_file
 from .provider import PolicyProvider, check_provider
-from .report import EpisodeMode, EpisodeReport, ShieldStatistics, StepReport
+from .report import EpisodeReport, ShieldStatistics, StepReport
+from .seeds import ResetSeeds, wrapper_rng
 from .spaces import StateIndex, check_action_space, episode_horizon
 from .trust import (
     Trust,
@@ -55,32 +45,6 @@ from .trust import (
 )
 
 __all__ = ["SafeWrapper"]
-
-#: Spawn key that separates the wrapper's random stream from an env's seeded with the same
-#: number (gymnasium seeds ``np_random`` as ``default_rng(seed)`` does). With the env's stream,
-#: the coupling's uniforms would be the env's transition uniforms one step later, so the
-#: executed action would depend on the noise that chose the current state.
-_RNG_SPAWN_KEY = (0x5AFE,)
-
-
-def _wrapper_rng(seed: int | None) -> np.random.Generator:
-    """The wrapper's own generator, independent of an env or agent seeded with ``seed``."""
-    if seed is None:
-        return np.random.default_rng()
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=_RNG_SPAWN_KEY))
-
-
-def _confidence_set(counts: TransitionCounts, config: ConfidenceConfig, *, horizon: int,
-                    reward_range: tuple[float, float], cost_range: tuple[float, float],
-                    terminal: np.ndarray) -> ConfidenceSet:
-    """Ξ from ``counts`` as ``config`` says; the given ranges fill the config's None ones, and
-    the rows of the model's ``terminal`` states are pinned (never those of an env's flag).
-
-    The only place the shield builds Ξ.
-    """
-    return counts.confidence_set(config, horizon=horizon, reward_range=reward_range,
-                                 cost_range=cost_range, terminal=terminal)
-
 
 class SafeWrapper(gym.Wrapper):
     """Shield a Discrete/MultiDiscrete-observation, Discrete-action env with an abstract model.
@@ -187,7 +151,7 @@ class SafeWrapper(gym.Wrapper):
         #: The model's terminal states on the ground (φ⁻¹ of the abstract ones): the only
         #: rows of Ξ pinned to a self-loop.
         self.terminal = model.terminal[model.phi]
-        self._flag_warned = np.zeros(model.n_states, dtype=bool)
+        self._flags = TerminalFlags(model)
         for name, flag in (("mixing", mixing), ("tighten", tighten)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise TypeError(f"`{name}` must be True or False, got {flag!r}")
@@ -210,12 +174,10 @@ class SafeWrapper(gym.Wrapper):
         self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
         self._rewards_seen = (np.inf, -np.inf)
         self.statistics = ShieldStatistics()
-        self.rng = _wrapper_rng(seed)
+        self.rng = wrapper_rng(seed)
         self._report: EpisodeReport | None = None
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
-        #: Seeds passed to reset so far, and whether the current episode repeats one.
-        self._reset_seeds: set[int] = set()
-        self._replaying = self._replay_warned = False
+        self._seeds = ResetSeeds()
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         self.provider = provider
 
@@ -240,8 +202,10 @@ class SafeWrapper(gym.Wrapper):
             config = self.confidence
             if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
                 config = config.replace(delta=config.delta / 2)
-            xi = _confidence_set(
-                self.counts, config, horizon=self.horizon,
+            # The only place the shield builds Ξ: the rows of the model's terminal states are
+            # pinned, never those of an env's flag.
+            xi = self.counts.confidence_set(
+                config, horizon=self.horizon,
                 reward_range=(low, high) if low <= high else (0.0, 1.0),
                 cost_range=(0.0, max(float(self.model.costs.max()), 0.0)),
                 terminal=self.terminal)
@@ -323,13 +287,13 @@ class SafeWrapper(gym.Wrapper):
         # construction, so that a caller resetting with one seed cannot pick the lottery's
         # outcome or the coupling's uniforms.
         obs, info = self.env.reset(seed=seed, options=options)
-        replaying = self._replaying if seed is None else self._seen_seed(seed)
+        replaying = self._seeds.replays(seed)
         try:
             state = self.state_index(obs)
         except ValueError as exc:
             raise InvalidTransitionError(
                 f"{self._env_name} returned {exc} at reset; call reset() again") from None
-        self._replaying = replaying
+        self._seeds.replaying = replaying
         if self.monitor is not None and not replaying:
             self.monitor.observe_start(state)
         if rescue is None:
@@ -382,11 +346,11 @@ class SafeWrapper(gym.Wrapper):
         r, cost, s_next, ended, cut = checked_step(
             self._env_name, s, executed, self._t, (obs, reward, terminated, truncated, info),
             self.state_index, self._ground_costs, self.counts)
-        if ended and not self.terminal[s_next]:
-            self._warn_flag(s_next)
+        if ended:
+            self._flags.ended_in(self._env_name, s_next)
         # The wrapper's own records are complete before the provider's hooks run, so that a
         # hook that raises leaves them consistent.
-        if not self._replaying:  # a replayed transition is no fresh sample (see reset)
+        if not self._seeds.replaying:  # a replayed transition is no fresh sample (see reset)
             self.counts.update(s, executed, r, cost, s_next, ended)
             if self.monitor is not None:
                 self.monitor.observe_step(s, executed, cost)
@@ -402,7 +366,7 @@ class SafeWrapper(gym.Wrapper):
         done = ended or truncated
         if done:
             self.statistics.record(report)
-            if not self._replaying:
+            if not self._seeds.replaying:
                 self.counts.end_episode()
         self._done = done
         if done and self.monitor is not None:
@@ -416,31 +380,6 @@ class SafeWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
 
-    def _seen_seed(self, seed: Any) -> bool:
-        """Record a reset seed; whether it was used before (then warn, once).
-
-        ``env.reset(seed=s)`` restarts the env's random stream: with a seed already used, the
-        episode (and every unseeded one after it) replays transitions the shield has counted.
-        Counting them again would shrink Ξ around repeated, not independent, outcomes: the
-        confidence sets need fresh draws, and the monitor would call a correct model wrong.
-        So those episodes run (certified on the counts so far) but are not counted until a
-        fresh seed restarts the stream elsewhere."""
-        try:
-            key = int(seed)
-        except (TypeError, ValueError):
-            raise TypeError(f"reset(seed=) must be an int or None, got {seed!r}") from None
-        seen = key in self._reset_seeds
-        self._reset_seeds.add(key)
-        if seen and not self._replay_warned:
-            self._replay_warned = True
-            warnings.warn(
-                f"reset(seed={key}) repeats a seed: the env replays its random stream, so the "
-                "shield does not count this episode's transitions (nor those of the unseeded "
-                "episodes after it) as new samples; it learns again after a reset with a "
-                "fresh seed or from an unseeded stream that was never replayed",
-                ReplayWarning, stacklevel=3)
-        return seen
-
     @property
     def _guarantee_void(self) -> bool:
         """Whether the monitor has found the stated model wrong (False without a monitor)."""
@@ -449,20 +388,6 @@ class SafeWrapper(gym.Wrapper):
     @property
     def _env_name(self) -> str:
         return type(self.env.unwrapped).__name__
-
-    def _warn_flag(self, state: int) -> None:
-        """Warn (once per state) that the env ended an episode in a state the model does not
-        call terminal. The flag is ignored: pinning the state to a self-loop on the word of
-        one flag would shrink Ξ below the truth wherever the env does not always stop there."""
-        if self._flag_warned[state]:
-            return
-        self._flag_warned[state] = True
-        warnings.warn(
-            f"{self._env_name} reported terminated=True on entering state {state}, which the "
-            f"model does not mark terminal (abstract state {int(self.model.phi[state])}); the "
-            "shield ignores the flag for its confidence set (the state's transitions stay as "
-            "observed), as only the model says which states are absorbing",
-            ModelMismatchWarning, stacklevel=3)
 
     def _current(self) -> EpisodeReport:
         if self._report is None:
@@ -513,24 +438,9 @@ class SafeWrapper(gym.Wrapper):
         """What a saved state is valid for: this wrapper's confidence configuration, ĉ, H, S,
         S̄, A, a SHA-256 of the model's arrays and of ``initial``, ``tighten``, ``method``,
         the fallback (its name, or a SHA-256 of its table) and a SHA-256 of ``factors``."""
-        model = self.model
-        configured = self._fallback.configured
-        fallback = next((name for name, kind in FALLBACKS.items() if type(configured) is kind),
-                        None)
-        if fallback is None:
-            fallback = f"table {_array_digest(getattr(configured, 'table', None))}"
-        return {"confidence": self.confidence.to_dict(), "cost_bound": float(model.cost_bound),
-                "horizon": int(self.horizon), "states": int(model.n_states),
-                "abstract_states": int(model.n_abstract), "actions": int(model.n_actions),
-                "model": _array_digest(model.phi, model.transitions, model.costs,
-                                       model.initial, model.terminal),
-                "initial": None if self.initial is None else _array_digest(self.initial),
-                "tighten": bool(self.tighten), "method": str(self.method),
-                "fallback": fallback,
-                "factors": None if self.factors is None else _array_digest(
-                    self.factors.values, np.array(self.factors.domains),
-                    np.array(self.factors.reads_action),
-                    *(np.array(p, dtype=np.int64) for p in self.factors.parents))}
+        return fingerprint(self.model, self.confidence, horizon=self.horizon,
+                           initial=self.initial, tighten=self.tighten, method=self.method,
+                           fallback=self._fallback.configured, factors=self.factors)
 
     def state_dict(self) -> dict[str, Any]:
         """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
@@ -548,7 +458,7 @@ class SafeWrapper(gym.Wrapper):
         return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
                 "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
                 "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
-                "reset_seeds": sorted(self._reset_seeds),
+                "reset_seeds": sorted(self._seeds.used),
                 "monitor": None if self.monitor is None else self.monitor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -559,14 +469,20 @@ class SafeWrapper(gym.Wrapper):
         :class:`~safe_shield.errors.InvalidStateError` naming it. Every field is checked
         before any is taken, and the optimistic fallback's plan is re-lifted and its cost
         recomputed with the model (docs/design.md §9.3)."""
-        restore = _checked_state(self, state)
-        restore()
+        saved = checked_state(state, fingerprint=self.fingerprint(),
+                              n_states=self.counts.n_states, n_actions=self.counts.n_actions,
+                              bit_generator=self.rng.bit_generator, fallback=self._fallback,
+                              monitor=self.monitor)
+        self.counts, self.statistics = saved.counts, saved.statistics
+        self.rng.bit_generator.state = saved.rng
+        self._rewards_seen, self._seeds.used = saved.rewards_seen, saved.reset_seeds
+        saved.restore()
         self._xi, self._done = None, True
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically (between episodes only), sealed
         with its format version and checksum (``safe_shield._io``; data only, no pickle)."""
-        write_sealed_data(path, self.state_dict(), kind=_SAVE_KIND, version=_SAVE_VERSION)
+        save_file(path, self.state_dict())
 
     def load(self, path: str | os.PathLike) -> None:
         """Restore a state written by :meth:`save`. The file is verified and decoded as data
@@ -574,34 +490,5 @@ class SafeWrapper(gym.Wrapper):
         from a wrapper with the same :meth:`fingerprint` (else
         :class:`~safe_shield.errors.StateMismatchError`) and every field must pass
         :meth:`load_state_dict`'s checks (else DamagedFileError naming the field)."""
-        state = read_sealed_data(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
-                                 remedy=_SAVE_REMEDY, pickled=_PICKLED_VERSIONS,
-                                 pickled_remedy=_PICKLED_REMEDY)
-        try:
-            self.load_state_dict(state)
-        except InvalidStateError as error:
-            raise DamagedFileError(path, f"the seal is intact but the content is not a valid "
-                                         f"shield state: {error}", _SAVE_REMEDY) from None
+        load_file(path, self.load_state_dict)
 
-
-#: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
-#: arrays, no pickle); the optimistic plan stored as its abstract table.
-_SAVE_KIND, _SAVE_VERSION = "shield-state", 3
-#: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
-_PICKLED_VERSIONS = (2,)
-_SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
-_PICKLED_REMEDY = ("if you wrote it yourself, load it with that earlier safe_shield and save "
-                   "it again with this one; else delete it and start the shield afresh")
-
-
-def _array_digest(*arrays: np.ndarray | None) -> str:
-    """SHA-256 of arrays' dtypes, shapes and bytes (None counts as a marker)."""
-    hasher = hashlib.sha256()
-    for array in arrays:
-        if array is None:
-            hasher.update(b"none;")
-            continue
-        array = np.ascontiguousarray(array)
-        hasher.update(f"{array.dtype.str}{array.shape};".encode())
-        hasher.update(array.tobytes())
-    return hasher.hexdigest()
