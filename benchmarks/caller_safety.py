@@ -318,8 +318,7 @@ def train_sb3(algorithm: str, wrapper: SafeWrapper, seed: int, steps: int):
     """An SB3 model trained ``steps`` steps on ``wrapper`` with ``attach``."""
     from stable_baselines3 import DQN, PPO
 
-    from safe_shield.integrations.sb3 import attach
-    from safe_shield.integrations.sb3_training import sb3_hyperparameters
+    from safe_shield.integrations.sb3 import attach, sb3_hyperparameters
 
     kind = {"ppo": PPO, "dqn": DQN}[algorithm]
     agent = kind("MlpPolicy", wrapper, seed=seed, device="cpu", verbose=0,

@@ -1,4 +1,4 @@
-"""Measure the PID Lagrangian (safe_shield.integrations.lagrangian) with and without the shield.
+"""Measure the PID Lagrangian (safe_shield.integrations.sb3.lagrangian) with and without the shield.
 
 For each env, algorithm (PPO, DQN), shield (on/off), Lagrangian (on/off) and seed, train for
 ``--episodes`` episodes and report, from the exact evaluation of every episode's executed
@@ -26,6 +26,58 @@ action, so the penalty never reaches the learner; ``--fallback least-cost`` show
     python benchmarks/lagrangian.py --only-lagrangian --shield on --mixing --fallback least-cost
     python benchmarks/lagrangian.py --update episode --raw-error --error-clip inf \
         --smoothing 0.2     # the callback's former update: per episode, raw error
+
+Measured (``safe-shield compare``, Factored, K = 2000, 5 seeds, the KL preset with
+tightening; the README has the table; this script and the commands above
+reproduce the single runs):
+
+- The former update (once per finished episode, raw error, α = 0.2) let λ overshoot to ≈ 5.9:
+  PPO runs 64 Factored episodes per rollout, so the integral took 64 steps per policy, and the
+  errors were lopsided (+0.41 for the initial policy, at most −0.09 below the target). PPO's
+  policy collapsed to b at (1, 1) (own cost 0.001) and did not recover: with the target ĉ, λ
+  was back at 0 by episode 1520 and the own cost was still 0.001 at episode 2000. Shielded
+  PPO and DQN ended at 0.100 and 0.120 (3 seeds). Once per rollout on the clipped error in
+  units of ĉ, λ stays within 0–2.1 around the dual optimum λ* = 1 (the Lagrangian reward of a
+  at (1, 1) is 1 − λ) and the shielded agents end at 0.176 (PPO, 0.167–0.182, 34% of the last
+  episodes certified) and 0.144 (DQN, 61%), without mixing and with the optimistic π_A.
+- The certificate is tight there: W of PPO's policies was 1.02–1.06 times their exact cost
+  after the first hundred episodes. What limits a certified policy is its own precision: it
+  beats π_A's 0.18 only with exact cost in [0.08, 0.094] (its value is 0.1 + its cost, and
+  W <= ĉ), and PPO's cost moves by 0.03–0.12 between successive updates (a traced run near
+  the target), so λ oscillates and the last episodes alternate between certified 0.15–0.19
+  and π_A's 0.18.
+  DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
+  policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
+- With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
+  0.1 + ĉ·(its cost)/W: the optimum 0.2 for a tight W, 0.19 at the W ≈ 1.1·(cost) measured
+  for the plain agents' rarely executed policies, so pushing the agent under ĉ only loses
+  value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
+  plain ones with mixing: 0.191 and 0.192, the agent's own share 0.10 of the last episodes.
+  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.188
+  (0.183–0.194, 5 seeds, this script) with the agent's own share 0.76 of
+  the last episodes; DQN, whose table is near 0 or near 1 at (1, 1), cannot aim that way.
+- The learner learns from *executed* transitions. With ``fallback="least-cost"`` and no
+  mixing a fallback episode never executes a costly action, so the penalty never reaches the
+  learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
+  costly actions the bound allows, and the learner sees their penalised rewards.
+- CliffWalking (4×6, H = 15, ĉ = 2, constrained optimum −10; K = 1000, 5 seeds, optimistic
+  π_A, no mixing): the shielded Lagrangian PPO has 0 violations, its own policy in 52% of the
+  last 10% of episodes, and ends at −14.8 (−24.7 to −10.9), not within 10% of −10. What
+  limits it is PPO's own learning in 15,000 steps, not λ nor the certificate: with the
+  identity abstraction and tightening the certificate is exact (W equalled the exact cost at
+  every update of a traced run), λ was 0 at the end on the two seeds certified throughout (their own
+  cost, 0 and 0.11, well under the target), and unshielded PPO with the same settings ends
+  at −16.2 (−22.4 to −11.7; PPO + Lagrangian unshielded −17.0). The three seeds at −10.9 to
+  −12.0 are those whose own policy was uncertified in most of the last episodes (share
+  0.17–0.27) and the optimistic π_A (itself about −10) ran. A certified policy is only safe,
+  not good: one seed's certified policies walked into the cliff (cost 0 there), averaging
+  −450 and −550 over episodes 400–600 and 600–800.
+  The actions the shield overrode and the learner was credited with (the log-probability
+  recomputed for the executed action, ``sb3/recorder.py``) were 1.4–7% of the steps (204–1072 of
+  15,000), and the seeds with the fewest (204, 235) were not the better ones. With mixing and
+  the least-cost π_A the same agent ends at −259 (5 seeds; −15.0 to −33.9 on four, and −1215
+  on the seed whose certified policy kept walking into the cliff): plain PPO with mixing ends
+  at −15.7 (−18.3 to −13.7, 5 seeds).
 """
 
 from __future__ import annotations
@@ -45,9 +97,14 @@ from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEp
 import safe_shield  # noqa: F401  (registers the AlwaysSafe envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate
 from safe_shield.config import ConfidenceConfig
-from safe_shield.experiments.compare import episode_evaluation
-from safe_shield.integrations.lagrangian import SIGNALS, UPDATES, attach_lagrangian
-from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
+from safe_shield.integrations.sb3 import (
+    SIGNALS,
+    UPDATES,
+    EpisodePolicyRecorder,
+    attach,
+    attach_lagrangian,
+    episode_evaluation,
+)
 
 ENVS = {"factored": "AlwaysSafe/Factored-v0", "cliff": "AlwaysSafe/CliffWalking-v0"}
 _NET = {"net_arch": [64, 64]}

@@ -35,8 +35,7 @@ from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
 
 from safe_shield import AbstractSafetyModel, SafeWrapper  # registers AlwaysSafe/*
-from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach
-from safe_shield.integrations.sb3_training import sb3_hyperparameters
+from safe_shield.integrations.sb3 import EpisodePolicyRecorder, attach, sb3_hyperparameters
 
 ALGORITHMS = {"ppo": PPO, "a2c": A2C, "dqn": DQN}
 

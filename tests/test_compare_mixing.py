@@ -176,8 +176,7 @@ def test_compare_files_carry_mixing_weight_and_lambda(tmp_path):
 def test_attach_switches_on_the_lagrangian_in_one_line():
     from stable_baselines3 import PPO
 
-    from safe_shield.integrations.lagrangian import LagrangianCallbacks
-    from safe_shield.integrations.sb3 import ExecutedActionCallback, attach
+    from safe_shield.integrations.sb3 import ExecutedActionCallback, LagrangianCallbacks, attach
 
     env = gym.make(FACTORED)
     model = PPO("MlpPolicy", SafeWrapper(env, default_abstraction(env)), n_steps=16,

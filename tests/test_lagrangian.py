@@ -19,14 +19,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize  # noqa: 
 import safe_shield  # noqa: E402, F401  (registers the envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper, TabularCMDP  # noqa: E402
 from safe_shield.config import ConfidenceConfig
-from safe_shield.integrations.lagrangian import (  # noqa: E402
+from safe_shield.integrations.sb3 import (  # noqa: E402  # noqa: E402
+    EpisodePolicyRecorder,
+    ExecutedActionCallback,
     LagrangianCallback,
     LagrangianCallbacks,
     attach_lagrangian,
-)
-from safe_shield.integrations.sb3 import (  # noqa: E402
-    EpisodePolicyRecorder,
-    ExecutedActionCallback,
 )
 from safe_shield_envs.base import TabularEnv  # noqa: E402
 

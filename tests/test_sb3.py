@@ -15,16 +15,14 @@ from stable_baselines3 import A2C, DQN, PPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
 
 from safe_shield import AbstractSafetyModel, SafeWrapper, evaluate  # noqa: E402
-from safe_shield.integrations.sb3 import (  # noqa: E402
+from safe_shield.integrations.sb3 import (  # noqa: E402  # noqa: E402
+    SB3_ALGORITHMS,
     EpisodePolicyRecorder,
     ExecutedActionCallback,
     SB3PolicyProvider,
     attach,
-    shield_sb3,
-)
-from safe_shield.integrations.sb3_training import (  # noqa: E402
-    SB3_ALGORITHMS,
     sb3_hyperparameters,
+    shield_sb3,
     train_sb3,
 )
 

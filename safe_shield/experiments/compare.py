@@ -22,8 +22,8 @@ finishes, a re-run skips the finished ones and rebuilds ``summary.csv`` from all
 (a configuration interrupted mid-training starts over). The agents (:data:`AGENTS`):
 
 - ``"ppo"``, ``"a2c"``, ``"dqn"`` and ``"ppo-lagrangian"``, ``"a2c-lagrangian"``,
-  ``"dqn-lagrangian"`` (:data:`~safe_shield.integrations.sb3_training.SB3_AGENTS`):
-  Stable-Baselines3 trained by :func:`~safe_shield.integrations.sb3_training.run_sb3`, on a
+  ``"dqn-lagrangian"`` (:data:`~safe_shield.integrations.sb3.agents.SB3_AGENTS`):
+  Stable-Baselines3 trained by :func:`~safe_shield.integrations.sb3.training.run_sb3`, on a
   shield with fallback ``fallback`` or on the bare env; the Lagrangian ones learn from
   reward − λ·cost;
 - ``"alwayssafe"``: the tabular AlwaysSafe learner with π_α, tightened
@@ -60,7 +60,8 @@ from ..cmdp import TabularCMDP
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import DamagedFileError, DamagedFilesError, DiskFullError
 from ..evaluation import EvaluationCache
-from ..integrations.sb3_training import SB3_AGENT_NAMES, run_sb3
+from ..integrations import sb3
+from ..integrations.sb3.agents import SB3_AGENT_NAMES
 from ..planning import solve
 from ..shield.decision import evaluate_mixture, mixture_components
 from .builders import FALLBACKS, GrantedFacts, ModelCost, log_if_slow, make_learner, make_shield
@@ -396,9 +397,9 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
             what = "shield reset (certification, fallback plan)" if shielded else "reset"
             log_if_slow(f"{agent}: {what}", seconds, **size)
 
-        run = run_sb3(agent, shield or ModelCost(env, model), episodes=episodes, seed=seed,
-                      cost_bound=float(model.cost_bound), progress=progress,
-                      on_reset=on_reset)
+        run = sb3.run_sb3(agent, shield or ModelCost(env, model), episodes=episodes, seed=seed,
+                          cost_bound=float(model.cost_bound), progress=progress,
+                          on_reset=on_reset)
         played = [_Played(r.policy, r.mode or "", r.mixing_weight, r.proposal, r.fallback,
                           r.cost, r.reward) for r in run.records]
         final_lambda = run.final_lambda

@@ -65,57 +65,8 @@ the λ in force, not with the λ of the step it was stored at.
 
 With ``fixed_lambda`` λ never changes (for tests and ablations); the signal is still recorded.
 
-Measured (``safe-shield compare``, Factored, K = 2000, 5 seeds, the KL preset with
-tightening; the README has the table; ``benchmarks/lagrangian.py`` and the commands there
-reproduce the single runs):
-
-- The former update (once per finished episode, raw error, α = 0.2) let λ overshoot to ≈ 5.9:
-  PPO runs 64 Factored episodes per rollout, so the integral took 64 steps per policy, and the
-  errors were lopsided (+0.41 for the initial policy, at most −0.09 below the target). PPO's
-  policy collapsed to b at (1, 1) (own cost 0.001) and did not recover: with the target ĉ, λ
-  was back at 0 by episode 1520 and the own cost was still 0.001 at episode 2000. Shielded
-  PPO and DQN ended at 0.100 and 0.120 (3 seeds). Once per rollout on the clipped error in
-  units of ĉ, λ stays within 0–2.1 around the dual optimum λ* = 1 (the Lagrangian reward of a
-  at (1, 1) is 1 − λ) and the shielded agents end at 0.176 (PPO, 0.167–0.182, 34% of the last
-  episodes certified) and 0.144 (DQN, 61%), without mixing and with the optimistic π_A.
-- The certificate is tight there: W of PPO's policies was 1.02–1.06 times their exact cost
-  after the first hundred episodes. What limits a certified policy is its own precision: it
-  beats π_A's 0.18 only with exact cost in [0.08, 0.094] (its value is 0.1 + its cost, and
-  W <= ĉ), and PPO's cost moves by 0.03–0.12 between successive updates (a traced run near
-  the target), so λ oscillates and the last episodes alternate between certified 0.15–0.19
-  and π_A's 0.18.
-  DQN's ε-greedy table plays a at (1, 1) with probability ε/2 or 1 − ε/2: its certified
-  policies are worth 0.1225 (ε = 0.05), so without mixing it cannot pass 0.18.
-- With the shield's mixing and the least-cost π_A (c_A = 0), any policy with W > ĉ is worth
-  0.1 + ĉ·(its cost)/W: the optimum 0.2 for a tight W, 0.19 at the W ≈ 1.1·(cost) measured
-  for the plain agents' rarely executed policies, so pushing the agent under ĉ only loses
-  value. The "plan" signal keeps λ at 0 and the Lagrangian PPO and DQN equal the
-  plain ones with mixing: 0.191 and 0.192, the agent's own share 0.10 of the last episodes.
-  ``signal="certificate", target_factor=1.1`` aims PPO's W just above ĉ instead: 0.188
-  (0.183–0.194, 5 seeds, ``benchmarks/lagrangian.py``) with the agent's own share 0.76 of
-  the last episodes; DQN, whose table is near 0 or near 1 at (1, 1), cannot aim that way.
-- The learner learns from *executed* transitions. With ``fallback="least-cost"`` and no
-  mixing a fallback episode never executes a costly action, so the penalty never reaches the
-  learner and λ climbs without effect; ``fallback="optimistic"`` (LP4's π_A) executes the
-  costly actions the bound allows, and the learner sees their penalised rewards.
-- CliffWalking (4×6, H = 15, ĉ = 2, constrained optimum −10; K = 1000, 5 seeds, optimistic
-  π_A, no mixing): the shielded Lagrangian PPO has 0 violations, its own policy in 52% of the
-  last 10% of episodes, and ends at −14.8 (−24.7 to −10.9), not within 10% of −10. What
-  limits it is PPO's own learning in 15,000 steps, not λ nor the certificate: with the
-  identity abstraction and tightening the certificate is exact (W equalled the exact cost at
-  every update of a traced run), λ was 0 at the end on the two seeds certified throughout (their own
-  cost, 0 and 0.11, well under the target), and unshielded PPO with the same settings ends
-  at −16.2 (−22.4 to −11.7; PPO + Lagrangian unshielded −17.0). The three seeds at −10.9 to
-  −12.0 are those whose own policy was uncertified in most of the last episodes (share
-  0.17–0.27) and the optimistic π_A (itself about −10) ran. A certified policy is only safe,
-  not good: one seed's certified policies walked into the cliff (cost 0 there), averaging
-  −450 and −550 over episodes 400–600 and 600–800.
-  The actions the shield overrode and the learner was credited with (the log-probability
-  recomputed for the executed action, ``sb3.py``) were 1.4–7% of the steps (204–1072 of
-  15,000), and the seeds with the fewest (204, 235) were not the better ones. With mixing and
-  the least-cost π_A the same agent ends at −259 (5 seeds; −15.0 to −33.9 on four, and −1215
-  on the seed whose certified policy kept walking into the cliff): plain PPO with mixing ends
-  at −15.7 (−18.3 to −13.7, 5 seeds).
+What it achieves under the shield on Factored and CliffWalking, and why (the measurements and
+the limits they show): ``benchmarks/lagrangian.py``, which reproduces them.
 """
 
 from __future__ import annotations
@@ -123,38 +74,28 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Sequence
 from dataclasses import astuple, dataclass, fields
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 try:
-    from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.buffers import ReplayBuffer
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
     from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
     from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "safe_shield.integrations.lagrangian needs Stable-Baselines3 and PyTorch: "
+        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
         "pip install safe-shield[sb3]"
     ) from exc
 
-from .. import SafeWrapper
-from .._io import atomic_open
-from .sb3 import EpisodePolicyRecorder, ExecutedActionCallback, attach
+from ..._io import atomic_open
+from ...shield.wrapper import SafeWrapper
+from .recorder import find_safe_wrapper
 
-__all__ = [
-    "SIGNALS",
-    "UPDATES",
-    "LagrangianCallback",
-    "LagrangianCallbacks",
-    "LambdaUpdate",
-    "attach_lagrangian",
-]
+__all__ = ["SIGNALS", "UPDATES", "LagrangianCallback", "LambdaUpdate"]
 
 #: What λ reacts to: ``"auto"`` (``"plan"`` on shielded sub-envs, the realised cost on the
 #: others), ``"plan"`` (the worst case of the plan the shield makes for the agent's current
@@ -578,57 +519,4 @@ def _shields_of(venv: VecEnv) -> list[SafeWrapper | None]:
     envs = getattr(layer, "envs", None)
     if envs is None:
         return [None] * venv.num_envs
-    found: list[SafeWrapper | None] = []
-    for env in envs:
-        current, shield = env, None
-        while shield is None:
-            if isinstance(current, SafeWrapper):
-                shield = current
-            elif isinstance(current, gym.Wrapper):
-                current = current.env
-            else:
-                break
-        found.append(shield)
-    return found
-
-
-class LagrangianCallbacks(CallbackList):
-    """``CallbackList([executed, lagrangian])`` with both callbacks as attributes.
-
-    ``executed`` is None when the model's env has neither a SafeWrapper nor an
-    :class:`~safe_shield.integrations.sb3.EpisodePolicyRecorder`.
-    """
-
-    def __init__(self, executed: ExecutedActionCallback | None,
-                 lagrangian: LagrangianCallback) -> None:
-        super().__init__([c for c in (executed, lagrangian) if c is not None])
-        self.executed = executed
-        self.lagrangian = lagrangian
-
-
-def attach_lagrangian(model: BaseAlgorithm,
-                      wrapper: SafeWrapper | Sequence[SafeWrapper] | None = None,
-                      **options: Any) -> LagrangianCallbacks:
-    """The one-line switch: :func:`~safe_shield.integrations.sb3.attach` plus the Lagrangian.
-
-    ``options`` go to :class:`LagrangianCallback`. When the model's env holds a SafeWrapper
-    (or an EpisodePolicyRecorder), or ``wrapper`` is given, ``attach(model, wrapper)`` gives
-    the shield its provider and the returned list runs the
-    :class:`~safe_shield.integrations.sb3.ExecutedActionCallback` first, then the
-    :class:`LagrangianCallback`. The two rewrite different locals (``actions``/``log_probs``
-    or ``buffer_actions`` versus ``rewards``) and the penalty reads only ``infos[i]["cost"]``,
-    the executed action's cost, so either order gives the same stored transition; the
-    executed-action callback goes first because it validates the step (the proposal the
-    shield saw is the model's) before anything is rewritten. Without a shield only the
-    Lagrangian callback is returned (it then needs ``cost_bound``)::
-
-        model.learn(10_000, callback=attach_lagrangian(model))
-    """
-    lagrangian = LagrangianCallback(**options)
-    venv = model.get_env()
-    if venv is None:
-        raise ValueError("the model has no environment")
-    shielded = any(venv.env_is_wrapped(SafeWrapper)) or \
-        any(venv.env_is_wrapped(EpisodePolicyRecorder))
-    executed = attach(model, wrapper) if shielded or wrapper is not None else None
-    return LagrangianCallbacks(executed, lagrangian)
+    return [find_safe_wrapper(env) for env in envs]
