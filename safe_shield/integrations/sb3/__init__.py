@@ -38,6 +38,8 @@ from .agents import (
 )
 from .evaluation import EpisodeEvaluator, PlayedEpisode, episode_evaluation, episode_outcomes
 
+#: The distributions of the ``sb3`` extra.
+_EXTRA = ("stable_baselines3", "torch")
 #: The module of each name that needs Stable-Baselines3, imported on first use.
 _DEFERRED = {
     "SB3PolicyProvider": "tables",
@@ -93,7 +95,14 @@ def __getattr__(name: str) -> Any:
     home = _DEFERRED.get(name)
     if home is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{home}"), name)
+    try:
+        module = importlib.import_module(f"{__name__}.{home}")
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").partition(".")[0] not in _EXTRA:
+            raise
+        raise ImportError(f"{__name__}.{name} needs Stable-Baselines3 and PyTorch: "
+                          "pip install safe-shield[sb3]") from exc
+    return getattr(module, name)
 
 
 def __dir__() -> list[str]:

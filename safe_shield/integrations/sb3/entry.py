@@ -29,15 +29,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
-
-try:
-    from stable_baselines3.common.base_class import BaseAlgorithm
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
-        "pip install safe-shield[sb3]"
-    ) from exc
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from ...abstraction import AbstractSafetyModel
 from ...shield.wrapper import SafeWrapper

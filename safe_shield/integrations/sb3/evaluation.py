@@ -22,16 +22,24 @@ __all__ = ["EpisodeEvaluator", "PlayedEpisode", "episode_evaluation", "episode_o
 
 
 class PlayedEpisode(Protocol):
-    """What an episode's evaluation reads: the executed ``policy``, the plan's
-    ``mixing_weight`` with, for a mixed plan, its ``proposal`` and ``fallback``, and the
-    realised ``cost`` and ``reward``."""
+    """What is kept of a played episode: the executed ``policy``, the shield's ``mode`` (``""``
+    or None unshielded), the plan's ``mixing_weight`` with, for a mixed plan, its
+    ``proposal`` and ``fallback``, and the realised ``cost`` and ``reward``."""
 
-    policy: np.ndarray
-    mixing_weight: float
-    proposal: np.ndarray | None
-    fallback: np.ndarray | None
-    cost: float
-    reward: float
+    @property
+    def policy(self) -> np.ndarray: ...
+    @property
+    def mode(self) -> str | None: ...
+    @property
+    def mixing_weight(self) -> float: ...
+    @property
+    def proposal(self) -> np.ndarray | None: ...
+    @property
+    def fallback(self) -> np.ndarray | None: ...
+    @property
+    def cost(self) -> float: ...
+    @property
+    def reward(self) -> float: ...
 
 
 class EpisodeEvaluator(EvaluationCache):

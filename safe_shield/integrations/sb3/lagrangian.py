@@ -78,18 +78,11 @@ from dataclasses import astuple, dataclass, fields
 from typing import Any
 
 import numpy as np
-
-try:
-    from stable_baselines3.common.buffers import ReplayBuffer
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
-        "pip install safe-shield[sb3]"
-    ) from exc
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from ..._io import atomic_open
 from ...shield.wrapper import SafeWrapper

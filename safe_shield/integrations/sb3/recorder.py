@@ -26,19 +26,12 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-
-try:
-    import torch as th
-    from stable_baselines3.common.base_class import BaseAlgorithm
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
-        "pip install safe-shield[sb3]"
-    ) from exc
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from ...cmdp import TabularCMDP
 from ...shield.spaces import episode_horizon

@@ -20,20 +20,13 @@ model (docs/design.md §6). What the shield needs from SB3, and where it comes f
 from __future__ import annotations
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
-
-try:
-    import torch as th
-    from stable_baselines3 import DQN
-    from stable_baselines3.common.base_class import BaseAlgorithm
-    from stable_baselines3.common.distributions import CategoricalDistribution
-    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-    from stable_baselines3.common.policies import ActorCriticPolicy, BaseModel
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
-        "pip install safe-shield[sb3]"
-    ) from exc
+from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.distributions import CategoricalDistribution
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy, BaseModel
 
 from ...shield.provider import Certifier, PolicyProvider
 

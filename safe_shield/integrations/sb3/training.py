@@ -16,20 +16,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gymnasium as gym
-
-try:
-    import torch
-    from stable_baselines3 import A2C, DQN, PPO
-    from stable_baselines3.common.callbacks import (
-        BaseCallback,
-        CallbackList,
-        StopTrainingOnMaxEpisodes,
-    )
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "safe_shield.integrations.sb3 needs Stable-Baselines3 and PyTorch: "
-        "pip install safe-shield[sb3]"
-    ) from exc
+import torch
+from stable_baselines3 import A2C, DQN, PPO
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    StopTrainingOnMaxEpisodes,
+)
 
 from .agents import sb3_agent, sb3_hyperparameters
 from .entry import attach
