@@ -22,11 +22,7 @@ pytest.importorskip("stable_baselines3")
 import safe_shield  # noqa: E402, F401  (registers the envs)
 from safe_shield import SafeWrapper  # noqa: E402
 from safe_shield.agents import TabularAgent  # noqa: E402
-from safe_shield.experiments.compare import (  # noqa: E402
-    episode_evaluation,
-    run_compare,
-    run_configuration,
-)
+from safe_shield.experiments.compare import run_compare, run_configuration  # noqa: E402
 from safe_shield.experiments.report import (  # noqa: E402
     COMPARE_EPISODE_COLUMNS,
     COMPARE_SUMMARY_COLUMNS,
@@ -37,6 +33,7 @@ from safe_shield.experiments.report import (  # noqa: E402
 )
 from safe_shield.experiments.rollout import run_episode  # noqa: E402
 from safe_shield.experiments.setups import default_abstraction  # noqa: E402
+from safe_shield.integrations.sb3 import episode_evaluation  # noqa: E402
 
 FACTORED = "AlwaysSafe/Factored-v0"
 BOUND = 0.1

@@ -165,7 +165,7 @@ def test_alwayssafe_without_the_cmdp_needs_the_reward_range(user_dir):
 
 
 def test_alwayssafe_time_is_estimated_and_a_long_one_said_up_front(caplog):
-    from safe_shield.experiments.compare import alwayssafe_estimate, load_problem, warn_if_long
+    from safe_shield.experiments.problem import alwayssafe_estimate, load_problem, warn_if_long
 
     # S·A·(1 + ⌈log2(K·H)⌉) = 2·1·(1 + 4) = 10 plans at most, once per episode at most.
     assert alwayssafe_estimate(2, 1, 2, 5)[0] == 5

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from safe_shield.experiments.compare import Configuration, run_compare
+from safe_shield.experiments.compare import run_compare
+from safe_shield.experiments.configurations import Configuration
 
 ROOT = Path(__file__).resolve().parents[2]
 FACTORED = "AlwaysSafe/Factored-v0"

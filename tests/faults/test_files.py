@@ -201,7 +201,8 @@ def _sealed_file(kind: str, tmp_path: Path) -> tuple[Path, callable]:
         wrapper.counts.save(path)
         return path, lambda: TransitionCounts.load(path)
     assert kind == "compare"
-    from safe_shield.experiments.compare import Configuration, read_result, run_compare
+    from safe_shield.experiments.compare import run_compare
+    from safe_shield.experiments.configurations import Configuration, read_result
 
     run_compare("AlwaysSafe/Factored-v0", agents=("alwayssafe",), shields=(True,), seeds=1,
                 episodes=10, out_dir=tmp_path, progress=False)
