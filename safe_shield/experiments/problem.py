@@ -49,11 +49,6 @@ class Problem:
     cmdp: TabularCMDP | None
     reward_range: tuple[float, float] | None = None
 
-    @property
-    def exact(self) -> bool:
-        """Whether executed policies are evaluated exactly (the true CMDP is known)."""
-        return self.cmdp is not None
-
     def learner_facts(self) -> TabularCMDP | GrantedFacts:
         """What AlwaysSafe is told of the problem: the true CMDP, else the abstract model with
         the setup's reward range; :class:`~.user_setup.SetupError` when there is neither."""

@@ -147,11 +147,6 @@ class EpisodeRecord:
     fallback: np.ndarray | None = None
     reset_seconds: float = math.nan
 
-    @property
-    def mixed(self) -> bool:
-        """Whether the episode followed a mixture of the agent's policy and π_A (0 < λ < 1)."""
-        return 0.0 < self.mixing_weight < 1.0
-
     def expected(self, cmdp: TabularCMDP) -> tuple[float, float]:
         """The exact (expected cost, expected return) on ``cmdp`` of the episode's policy: for
         a mixed plan the mixture of π and π_A, else of the executed ``policy``."""

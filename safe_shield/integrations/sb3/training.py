@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gymnasium as gym
 import torch
@@ -33,22 +33,11 @@ __all__ = ["SB3Run", "run_sb3", "train_sb3"]
 
 @dataclass
 class SB3Run:
-    """What :func:`run_sb3` returns: one record per episode and, for a Lagrangian agent, the
-    λ after each of its updates (``lambdas``: one per rollout for PPO/A2C, one per finished
-    episode for DQN; empty otherwise)."""
+    """What :func:`run_sb3` returns: one record per episode and ``final_lambda``, λ when
+    training stopped (the initial λ if it never updated; NaN without the Lagrangian)."""
 
     records: list[EpisodeRecord]
-    lambdas: list[float] = field(default_factory=list)
-    #: λ when training stopped (the initial λ if it never updated; NaN without the
-    #: Lagrangian).
-    lam: float = math.nan
-
-    @property
-    def final_lambda(self) -> float:
-        """λ after the last episode; NaN for an agent without the Lagrangian."""
-        if not math.isnan(self.lam):
-            return self.lam
-        return self.lambdas[-1] if self.lambdas else math.nan
+    final_lambda: float = math.nan
 
 
 class _Progress(BaseCallback):
@@ -114,8 +103,4 @@ def run_sb3(name: str, env: gym.Env, *, episodes: int, seed: int,
     records = recorder.records[:episodes]
     if len(records) != episodes:
         raise RuntimeError(f"{name} ran {len(records)} episodes, expected {episodes}")
-    if lagrangian is None:
-        return SB3Run(records)
-    # Per rollout, a run shorter than two rollouts of an unshielded agent never updates λ.
-    return SB3Run(records, [u.lam for u in lagrangian.history if u.episode < episodes],
-                  float(lagrangian.lam))
+    return SB3Run(records, math.nan if lagrangian is None else float(lagrangian.lam))
