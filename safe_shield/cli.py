@@ -38,10 +38,11 @@ from .config import DEFAULT_CONFIDENCE, Preset
 from .errors import DamagedFileError, DiskFullError, Terminated
 from .experiments.builders import FALLBACKS
 from .experiments.compare import AGENTS, run_compare
+from .experiments.compare_results import format_compare
 from .experiments.executors import EXECUTORS
-from .experiments.report import format_compare, format_summary
 from .experiments.runner import run_experiment
 from .experiments.setups import SETUP_KEYS, SETUPS, get_setup
+from .experiments.summary import format_summary
 from .experiments.user_setup import parse_setup_args
 
 __all__ = ["build_parser", "main"]

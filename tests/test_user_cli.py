@@ -17,13 +17,13 @@ import pytest
 from safe_shield import AbstractSafetyModel, InvalidModelError, TabularCMDP
 from safe_shield.cli import build_parser, main
 from safe_shield.experiments import builders
-from safe_shield.experiments.report import (
+from safe_shield.experiments.compare_results import (
     COMPARE_MC_EPISODE_COLUMNS,
     COMPARE_MC_SUMMARY_COLUMNS,
     COMPARE_SUMMARY_COLUMNS,
     MONTE_CARLO_NOTE,
-    read_csv,
 )
+from safe_shield.experiments.results_csv import read_csv
 from safe_shield.experiments.user_setup import SetupError, parse_setup_args
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,9 @@
 - :mod:`.user_setup`: a user's own problem (:class:`UserSetup`, :func:`load_setup`), which both
   commands take as ``--setup module:function``;
 - :mod:`.executors`: where jobs of both run (in-process, local process pool, Ray);
-- :mod:`.report`: metrics, CSV files, tables and figures of both.
+- :mod:`.metrics` and :mod:`.results_csv`: the metrics and the CSV files of both;
+  :mod:`.summary` and :mod:`.figure`: the reproduction's summary table and Figure 3;
+  :mod:`.compare_results` and :mod:`.compare_plot`: the comparison's results and figure.
 
 >>> from safe_shield.experiments import SETUP_KEYS
 >>> SETUP_KEYS
@@ -22,7 +24,8 @@ paper's K = 5000 episodes with seeds 0, 1, 2 and writes ``results/factored/episo
 
 from .compare import run_compare
 from .executors import EXECUTORS, TaskFailure
-from .report import SUMMARY_COLUMNS, format_summary, plot, read_csv, summarize
+from .figure import plot
+from .results_csv import read_csv
 from .runner import (
     COLUMNS,
     TASK_COLUMNS,
@@ -33,6 +36,7 @@ from .runner import (
     run_tasks,
 )
 from .setups import SETUP_KEYS, SETUPS, Setup, get_setup
+from .summary import SUMMARY_COLUMNS, format_summary, summarize
 from .user_setup import SetupError, UserSetup, load_setup
 
 __all__ = [
