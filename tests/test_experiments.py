@@ -37,12 +37,8 @@ from safe_shield.experiments import (
 )
 from safe_shield.experiments.builders import make_learner
 from safe_shield.experiments.executors import TaskFailure
-from safe_shield.experiments.runner import (
-    derive_seeds,
-    paper_confidence,
-    planned_confidence,
-    run_tasks,
-)
+from safe_shield.experiments.task_runner import run_tasks
+from safe_shield.experiments.tasks import derive_seeds, planned_confidence
 
 #: Hand values. Factored: ĉ + (1 − p)·1 = 0.1 + 0.1 (paper Ex. 2.1). Simple: from start s0 the
 #: i-th MOVE earns ((s0 + i − 1) mod 3) + 1; ĉ = 3 allows 9 moves over the three (uniform) starts
@@ -250,7 +246,6 @@ def test_other_configuration_in_the_same_folder_is_refused(small_run: Path) -> N
 def test_tasks_default_to_the_default_confidence_planned_over_k() -> None:
     assert Task("simple", "OptCMDP", 0, 20).confidence == ConfidenceConfig(
         preset="kl", delta=0.05, planned_episodes=20)
-    assert paper_confidence(20) == ConfidenceConfig(preset="paper", planned_episodes=20)
 
 
 def _stable(row: tuple) -> tuple:

@@ -15,8 +15,8 @@ from models import _sparse_distribution, box_around, factored_cmdp, min_cost_dp
 from safe_shield import AbstractSafetyModel, ConfidenceSet, SolverError
 from safe_shield.experiments.builders import make_learner
 from safe_shield.experiments.rollout import run_episode
-from safe_shield.experiments.runner import planned_confidence
 from safe_shield.experiments.setups import get_setup
+from safe_shield.experiments.tasks import planned_confidence
 from safe_shield.lp import SolverStatus, lp4
 from safe_shield.lp.one_to_one import (
     holds_in_boxes,

@@ -3,7 +3,10 @@
 - :mod:`.setups`: the paper's three experiments (env, K, agents);
 - :mod:`.rollout`: the one episode loop; :mod:`.builders`: the one place learners and shields
   are built from a :class:`~safe_shield.config.ConfidenceConfig`;
-- :mod:`.runner`: resumable (setup, agent, seed) tasks and :func:`run_experiment`;
+- :mod:`.tasks`: what a (setup, agent, seed) task is; :mod:`.task_files`: its CSV and
+  checkpoint; :mod:`.task_runner`: running tasks, resumable; :mod:`.config_file`: a results
+  folder's settings; :mod:`.runner`: :func:`run_experiment`, the tasks of some setups and seeds
+  and their aggregates;
 - :mod:`.compare`: shielded versus unshielded SB3 agents (plain and Lagrangian) and
   AlwaysSafe, with and without mixing (:func:`run_compare`);
 - :mod:`.user_setup`: a user's own problem (:class:`UserSetup`, :func:`load_setup`), which both
@@ -26,17 +29,11 @@ from .compare import run_compare
 from .executors import EXECUTORS, TaskFailure
 from .figure import plot
 from .results_csv import read_csv
-from .runner import (
-    COLUMNS,
-    TASK_COLUMNS,
-    Task,
-    optimal_value,
-    run_experiment,
-    run_task,
-    run_tasks,
-)
+from .runner import run_experiment
 from .setups import SETUP_KEYS, SETUPS, Setup, get_setup
 from .summary import SUMMARY_COLUMNS, format_summary, summarize
+from .task_runner import optimal_value, run_task, run_tasks
+from .tasks import COLUMNS, TASK_COLUMNS, Task
 from .user_setup import SetupError, UserSetup, load_setup
 
 __all__ = [

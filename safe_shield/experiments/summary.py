@@ -1,6 +1,6 @@
 """The reproduction's per-agent summary of its episode rows, and its text table.
 
-A row is a mapping with the keys of :data:`safe_shield.experiments.runner.COLUMNS` (and
+A row is a mapping with the keys of :data:`safe_shield.experiments.tasks.COLUMNS` (and
 optionally ``seconds``, the episode's wall time).
 """
 
