@@ -34,6 +34,8 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+import gymnasium as gym
+
 from .config import DEFAULT_CONFIDENCE, Preset
 from .errors import DamagedFileError, DiskFullError, Terminated
 from .experiments.builders import FALLBACKS
@@ -124,8 +126,6 @@ def _unwritable(folder: Path) -> str | None:
 
 def _without_true_cmdp(env_id: str) -> str | None:
     """Why ``compare`` cannot run on ``env_id`` (not registered, or no true CMDP), or None."""
-    import gymnasium as gym
-
     try:
         env = gym.make(env_id)
     except (gym.error.Error, ImportError) as error:
