@@ -34,14 +34,17 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+import gymnasium as gym
+
 from .config import DEFAULT_CONFIDENCE, Preset
 from .errors import DamagedFileError, DiskFullError, Terminated
 from .experiments.builders import FALLBACKS
 from .experiments.compare import AGENTS, run_compare
+from .experiments.compare_results import format_compare
 from .experiments.executors import EXECUTORS
-from .experiments.report import format_compare, format_summary
 from .experiments.runner import run_experiment
 from .experiments.setups import SETUP_KEYS, SETUPS, get_setup
+from .experiments.summary import format_summary
 from .experiments.user_setup import parse_setup_args
 
 __all__ = ["build_parser", "main"]
@@ -123,8 +126,6 @@ def _unwritable(folder: Path) -> str | None:
 
 def _without_true_cmdp(env_id: str) -> str | None:
     """Why ``compare`` cannot run on ``env_id`` (not registered, or no true CMDP), or None."""
-    import gymnasium as gym
-
     try:
         env = gym.make(env_id)
     except (gym.error.Error, ImportError) as error:

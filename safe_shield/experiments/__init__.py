@@ -3,13 +3,18 @@
 - :mod:`.setups`: the paper's three experiments (env, K, agents);
 - :mod:`.rollout`: the one episode loop; :mod:`.builders`: the one place learners and shields
   are built from a :class:`~safe_shield.config.ConfidenceConfig`;
-- :mod:`.runner`: resumable (setup, agent, seed) tasks and :func:`run_experiment`;
+- :mod:`.tasks`: what a (setup, agent, seed) task is; :mod:`.task_files`: its CSV and
+  checkpoint; :mod:`.task_runner`: running tasks, resumable; :mod:`.config_file`: a results
+  folder's settings; :mod:`.runner`: :func:`run_experiment`, the tasks of some setups and seeds
+  and their aggregates;
 - :mod:`.compare`: shielded versus unshielded SB3 agents (plain and Lagrangian) and
   AlwaysSafe, with and without mixing (:func:`run_compare`);
 - :mod:`.user_setup`: a user's own problem (:class:`UserSetup`, :func:`load_setup`), which both
   commands take as ``--setup module:function``;
 - :mod:`.executors`: where jobs of both run (in-process, local process pool, Ray);
-- :mod:`.report`: metrics, CSV files, tables and figures of both.
+- :mod:`.metrics` and :mod:`.results_csv`: the metrics and the CSV files of both;
+  :mod:`.summary` and :mod:`.figure`: the reproduction's summary table and Figure 3;
+  :mod:`.compare_results` and :mod:`.compare_plot`: the comparison's results and figure.
 
 >>> from safe_shield.experiments import SETUP_KEYS
 >>> SETUP_KEYS
@@ -22,17 +27,13 @@ paper's K = 5000 episodes with seeds 0, 1, 2 and writes ``results/factored/episo
 
 from .compare import run_compare
 from .executors import EXECUTORS, TaskFailure
-from .report import SUMMARY_COLUMNS, format_summary, plot, read_csv, summarize
-from .runner import (
-    COLUMNS,
-    TASK_COLUMNS,
-    Task,
-    optimal_value,
-    run_experiment,
-    run_task,
-    run_tasks,
-)
+from .figure import plot
+from .results_csv import read_csv
+from .runner import run_experiment
 from .setups import SETUP_KEYS, SETUPS, Setup, get_setup
+from .summary import SUMMARY_COLUMNS, format_summary, summarize
+from .task_runner import optimal_value, run_task, run_tasks
+from .tasks import COLUMNS, TASK_COLUMNS, Task
 from .user_setup import SetupError, UserSetup, load_setup
 
 __all__ = [
