@@ -18,8 +18,9 @@ from safe_shield_envs import register_envs as _register_envs
 from .abstraction import AbstractSafetyModel
 from .certify import Certificate, worst_case_cost
 from .cmdp import TabularCMDP
-from .confidence import ConfidenceSet, TransitionCounts
+from .confidence import ConfidenceSet
 from .config import DEFAULT_CONFIDENCE, ConfidenceConfig, Preset
+from .counts import TransitionCounts
 from .errors import (
     DamagedFileError,
     InfeasibleBoundError,

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .confidence import TransitionCounts
+from .counts import TransitionCounts
 from .errors import InvalidModelError, InvalidPolicyError, InvalidStateError
 
 __all__ = [

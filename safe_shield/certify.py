@@ -28,7 +28,7 @@ import numpy as np
 
 from ._validation import as_array, check_cost_bound, check_distributions
 from .abstraction import AbstractSafetyModel
-from .confidence_set import ConfidenceSet
+from .confidence import ConfidenceSet
 from .errors import InvalidModelError
 from .intervals import BoxFill, SparseBoxes, dense_boxes, fill_order, narrow_groups
 from .lp import lp5

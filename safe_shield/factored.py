@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bounds import kl_interval, mixture_level
-from .confidence_set import ConfidenceSet
+from .confidence import ConfidenceSet
 from .errors import InvalidModelError
 from .tolerances import PROBABILITY_ATOL
 

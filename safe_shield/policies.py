@@ -20,7 +20,7 @@ import numpy as np
 
 from .abstraction import AbstractSafetyModel
 from .certify import Certificate, worst_case_cost
-from .confidence_set import ConfidenceSet
+from .confidence import ConfidenceSet
 from .dp import solve_lp4_tight_dp
 from .errors import SolverError
 from .lp import LinearProgram, LPSolution, lp4

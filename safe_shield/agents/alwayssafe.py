@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..abstraction import AbstractSafetyModel
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..policies import PlannedPolicies, plan, policy_alpha, policy_test
 from ..shield.provider import Certifier
 from .base import TabularAgent, _policy_table

@@ -15,9 +15,9 @@ import numpy as np
 
 from .._state import checked, fields, integer, integer_array, rng_state
 from .._state import counts as saved_counts
-from ..confidence import TransitionCounts
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
+from ..counts import TransitionCounts
 from ..errors import InvalidStateError
 from ..policy import as_time_dependent, sample
 from ..schedule import DoublingSchedule

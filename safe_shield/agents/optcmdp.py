@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..dp import solve_lp2_dp
 from ..lp import lp2
 from ..policy import occupancy_to_policy

@@ -44,7 +44,7 @@ from .._validation import (
 )
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..errors import InfeasibleBoundError, InvalidModelError, SolverError
 from ..evaluation import evaluate
 from ..intervals import block_sums

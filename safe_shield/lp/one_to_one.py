@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..abstraction import AbstractSafetyModel
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..tolerances import BOX_ATOL
 from .constraints import abstract_flow, cost_bound, initial_distribution
 from .formulation import LinearProgram, VariableBlock

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from .constraints import (
     Occupancies,
     abstract_flow,

@@ -7,7 +7,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..abstraction import AbstractSafetyModel
-from ..confidence import count_entries
+from ..counts import count_entries
 from ..errors import InvalidModelError
 
 __all__ = ["Blocks", "checked_counts"]

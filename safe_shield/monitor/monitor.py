@@ -16,8 +16,8 @@ from scipy.special import logsumexp
 from .._state import fields, integer
 from .._validation import as_array, check_distributions, normalised
 from ..abstraction import AbstractSafetyModel
-from ..confidence import TransitionCounts
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
+from ..counts import TransitionCounts
 from ..errors import InvalidModelError, InvalidStateError
 from ..tolerances import PROBABILITY_ATOL
 from .blocks import Blocks

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._validation import as_array, check_distributions, normalised
 from ..abstraction import AbstractSafetyModel
-from ..confidence import TransitionCounts
+from ..counts import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError
 from ..monitor import ModelMismatchWarning
 from ..tolerances import PROBABILITY_ATOL

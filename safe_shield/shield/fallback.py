@@ -24,8 +24,8 @@ import numpy as np
 
 from .._state import checked, integer_array
 from ..abstraction import AbstractSafetyModel
-from ..confidence import TransitionCounts
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
+from ..counts import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidStateError, SolverError
 from ..planning import least_cost_abstract_policy
 from ..policies import plan

@@ -27,8 +27,8 @@ from .._io import read_sealed_data, write_sealed_data
 from .._state import checked, fields, integer, real, rng_state
 from .._state import counts as saved_counts
 from ..abstraction import AbstractSafetyModel
-from ..confidence import TransitionCounts
 from ..config import ConfidenceConfig
+from ..counts import TransitionCounts
 from ..errors import DamagedFileError, InvalidStateError, StateMismatchError
 from ..factored import TransitionFactors
 from ..monitor import MismatchMonitor

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..abstraction import AbstractSafetyModel
 from ..certify import recursion_boxes, robust_induction, start_value
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..policy import as_time_dependent
 
 __all__ = [

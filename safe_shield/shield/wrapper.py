@@ -19,9 +19,9 @@ import numpy as np
 
 from ..abstraction import AbstractSafetyModel
 from ..certify import METHODS, Certificate, worst_case_cost
-from ..confidence import TransitionCounts
-from ..confidence_set import ConfidenceSet
+from ..confidence import ConfidenceSet
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
+from ..counts import TransitionCounts
 from ..errors import InvalidModelError, InvalidPolicyError, InvalidTransitionError, SolverError
 from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus

@@ -22,8 +22,8 @@ import pytest
 
 import safe_shield  # noqa: F401  (registers the envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper
-from safe_shield.confidence import TransitionCounts
 from safe_shield.config import ConfidenceConfig
+from safe_shield.counts import TransitionCounts
 from safe_shield.errors import DamagedFileError, DamagedFilesError, StateMismatchError
 from safe_shield.evaluation import evaluate
 from safe_shield.experiments import COLUMNS, Task, read_csv, run_experiment, run_task

@@ -27,8 +27,8 @@ from shield_cases import (
 )
 
 from safe_shield import AbstractSafetyModel, ReplayWarning, evaluate, worst_case_cost
-from safe_shield.confidence import TransitionCounts
 from safe_shield.config import ConfidenceConfig
+from safe_shield.counts import TransitionCounts
 from safe_shield.shield import SafeWrapper
 from safe_shield.shield.trust import abstract_trust, ground_trust
 from safe_shield_envs.simple import MOVE, simple_cmdp
