@@ -11,7 +11,7 @@ pytest.importorskip("stable_baselines3")
 
 from safe_shield.cli import build_parser, main  # noqa: E402
 from safe_shield.experiments.compare import AGENTS, run_compare, run_configuration  # noqa: E402
-from safe_shield.experiments.report import (  # noqa: E402
+from safe_shield.experiments.compare_results import (  # noqa: E402
     COMPARE_EPISODE_COLUMNS,
     COMPARE_SUMMARY_COLUMNS,
     read_compare,
@@ -86,7 +86,7 @@ def test_files_read_back_into_the_same_runs(factored_run):
 def test_plotting_leaves_the_callers_matplotlib_backend_alone(factored_run, tmp_path):
     import matplotlib
 
-    from safe_shield.experiments.report import plot_compare
+    from safe_shield.experiments.compare_plot import plot_compare
 
     before = matplotlib.get_backend()
     matplotlib.use("svg")  # a caller's choice, which switching to Agg would overwrite

@@ -23,14 +23,14 @@ import safe_shield  # noqa: E402, F401  (registers the envs)
 from safe_shield import SafeWrapper  # noqa: E402
 from safe_shield.agents import TabularAgent  # noqa: E402
 from safe_shield.experiments.compare import run_compare, run_configuration  # noqa: E402
-from safe_shield.experiments.report import (  # noqa: E402
+from safe_shield.experiments.compare_results import (  # noqa: E402
     COMPARE_EPISODE_COLUMNS,
     COMPARE_SUMMARY_COLUMNS,
     CompareRun,
-    count_violations,
     read_compare,
-    read_csv,
 )
+from safe_shield.experiments.metrics import count_violations  # noqa: E402
+from safe_shield.experiments.results_csv import read_csv  # noqa: E402
 from safe_shield.experiments.rollout import run_episode  # noqa: E402
 from safe_shield.experiments.setups import default_abstraction  # noqa: E402
 from safe_shield.integrations.sb3 import episode_evaluation  # noqa: E402

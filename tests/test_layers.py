@@ -1,6 +1,11 @@
-"""No import cycles: the module-level imports inside safe_shield and safe_shield_envs form a
-directed acyclic graph (imports inside functions and under ``if TYPE_CHECKING:`` are not
-executed at import time and are left out)."""
+"""The package is a stack of layers (docs/design.md §10): every import inside safe_shield and
+safe_shield_envs, at module level, inside functions and under ``if TYPE_CHECKING:``, goes down
+the layers or stays within one, the imports form a directed acyclic graph of modules, and no
+function imports one of our own modules.
+
+An import inside a function or under ``TYPE_CHECKING`` does not run at import time, so it can
+hide a cycle that Python never trips over: two modules that need each other. The rules count
+them all, so that a module's dependencies are what its imports say, in one direction."""
 
 from __future__ import annotations
 
@@ -26,22 +31,27 @@ def _modules() -> dict[str, Path]:
     return found
 
 
-def _top_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
-    """Import statements run at import time: module body, descending into if/try blocks
-    (except ``if TYPE_CHECKING:``), not into functions or classes."""
-    found, stack = [], list(tree.body)
-    while stack:
-        node = stack.pop()
-        if isinstance(node, (ast.Import, ast.ImportFrom)):
-            found.append(node)
-        elif isinstance(node, ast.If):
-            if not (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"):
-                stack += node.body
-            stack += node.orelse
-        elif isinstance(node, ast.Try):
-            stack += node.body + node.orelse + node.finalbody
-            stack += [n for handler in node.handlers for n in handler.body]
-    return found
+def _imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
+    """Every import statement of a module, at any depth."""
+    return [node for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))]
+
+
+def _function_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
+    """Import statements inside a function (or method) of a module."""
+    return [node for function in ast.walk(tree)
+            if isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef))
+            for node in ast.walk(function) if isinstance(node, (ast.Import, ast.ImportFrom))]
+
+
+def _is_own(node: ast.Import | ast.ImportFrom) -> bool:
+    """Whether ``node`` imports one of our own modules."""
+    if isinstance(node, ast.ImportFrom):
+        if node.level:  # relative: within the package
+            return True
+        names = [node.module or ""]
+    else:
+        names = [alias.name for alias in node.names]
+    return any(name.split(".")[0] in PACKAGES for name in names)
 
 
 def _chain(module: str) -> list[str]:
@@ -51,7 +61,7 @@ def _chain(module: str) -> list[str]:
 
 
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the modules of the packages it imports at module level.
+    """Module -> the modules of the packages it imports, at any depth.
 
     Importing ``a.b.c`` runs ``a``, ``a.b`` and ``a.b.c``; the packages above the importing
     module are already running and count only when a name is read from them
@@ -65,7 +75,7 @@ def import_graph() -> dict[str, set[str]]:
         package = module if is_package else module.rpartition(".")[0]
         running = set(_chain(module)[1:])
         edges = graph[module]
-        for node in _top_level_imports(ast.parse(path.read_text(), str(path))):
+        for node in _imports(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):
                 for alias in node.names:
                     edges |= set(_chain(alias.name)) - running
@@ -114,9 +124,11 @@ def test_the_finder_sees_a_cycle() -> None:
 
 def test_the_graph_holds_known_edges() -> None:
     graph = import_graph()
-    assert "safe_shield.experiments.runner" in graph["safe_shield.experiments.compare"]
+    assert "safe_shield.experiments.configurations" in graph["safe_shield.experiments.compare"]
     assert "safe_shield.cmdp" in graph["safe_shield_envs.base"]
-    # Registration imports no env module.
+    # Registration imports no env module. (Its env classes, like the SB3-bound names of
+    # integrations.sb3, are a lazy facade: importlib on first access, from a package to its
+    # own submodules, which the graph does not see.)
     assert graph["safe_shield_envs"] == set()
 
 
@@ -125,3 +137,88 @@ def test_no_import_cycles(package: str) -> None:
     graph = import_graph()
     assert any(m.startswith(package) for m in graph)
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
+
+
+def test_the_graph_sees_hidden_imports(tmp_path: Path) -> None:
+    source = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import a\n"
+              "def f():\n    from .b import g\n    import numpy\n")
+    tree = ast.parse(source)
+    assert len(_imports(tree)) == 4  # typing, a, b.g, numpy
+    assert [_is_own(node) for node in _function_imports(tree)] == [True, False]
+
+
+def test_no_function_imports_our_own_modules() -> None:
+    """Lazy imports are for optional third-party dependencies (matplotlib, ray, torch, ...);
+    one of our modules needed inside a function is a dependency to state at the top."""
+    found = [f"{path.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}"
+             for path in _modules().values()
+             for node in _function_imports(ast.parse(path.read_text(), str(path)))
+             if _is_own(node)]
+    assert found == [], "\n".join(found)
+
+
+#: The architecture, bottom to top: a module may import modules of its own layer or of layers
+#: below it, never above. Each entry lists module names relative to ``safe_shield`` (a name
+#: covers its submodules); ``safe_shield_envs`` names are absolute.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("foundations", ("errors", "tolerances", "config", "schedule", "_io", "_validation",
+                     "safe_shield_envs:package")),
+    ("models", ("cmdp", "policy", "bounds", "evaluation", "abstraction")),
+    ("interval store", ("intervals",)),
+    ("confidence sets", ("confidence", "counts", "factored", "_state")),
+    ("programs", ("lp", "dp")),
+    ("certification", ("certify",)),
+    ("planning", ("planning", "policies")),
+    ("monitor", ("monitor",)),
+    ("shield", ("shield",)),
+    ("public names", ("safe_shield:package",)),
+    ("environments", ("safe_shield_envs",)),
+    ("agents", ("agents",)),
+    ("integrations", ("integrations",)),
+    ("experiments", ("experiments",)),
+    ("command line", ("cli",)),
+)
+
+
+def layer_of(module: str) -> int:
+    """Index in :data:`LAYERS` of ``module``'s layer (the longest matching name)."""
+    best, length = -1, -1
+    for index, (_, names) in enumerate(LAYERS):
+        for name in names:
+            if name.endswith(":package"):  # the package's own __init__, not its submodules
+                if module == name.removesuffix(":package"):
+                    return index
+                continue
+            full = name if name.startswith("safe_shield_envs") else f"safe_shield.{name}"
+            if (module == full or module.startswith(full + ".")) and len(full) > length:
+                best, length = index, len(full)
+    if best < 0:
+        raise KeyError(f"{module} has no layer in LAYERS: place it")
+    return best
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """The edges of ``graph`` that import from a higher layer, as readable lines."""
+    return [f"{module} ({LAYERS[layer_of(module)][0]}) imports {target} "
+            f"({LAYERS[layer_of(target)][0]})"
+            for module, targets in sorted(graph.items()) for target in sorted(targets)
+            if layer_of(target) > layer_of(module)]
+
+
+def test_the_layer_check_sees_an_upward_import() -> None:
+    assert layer_of("safe_shield") > layer_of("safe_shield.shield.wrapper")
+    assert layer_of("safe_shield_envs") < layer_of("safe_shield_envs.simple")
+    graph = {"safe_shield.certify": {"safe_shield.shield.wrapper"},
+             "safe_shield.shield.wrapper": {"safe_shield.certify"}}
+    assert upward_imports(graph) == [
+        "safe_shield.certify (certification) imports safe_shield.shield.wrapper (shield)"]
+
+
+def test_every_module_has_a_layer() -> None:
+    for module in import_graph():
+        layer_of(module)
+
+
+def test_imports_go_down_the_layers() -> None:
+    found = upward_imports(import_graph())
+    assert found == [], "\n".join(found)

@@ -53,12 +53,14 @@ from ..integrations.sb3.agents import SB3_AGENT_NAMES
 from ..integrations.sb3.evaluation import PlayedEpisode, episode_outcomes
 from ..planning import solve
 from .builders import FALLBACKS, ModelCost, log_if_slow, make_learner, make_shield
+from .compare_plot import plot_compare
+from .compare_results import CompareRun, write_compare
+from .config_file import check_config
 from .configurations import Configuration, read_result, write_result
 from .executors import ProgressHook, run_jobs
 from .problem import SetupArgs, load_problem, sorted_setup_args, warn_if_long
-from .report import CompareRun, plot_compare, write_compare
 from .rollout import run_episode
-from .runner import _check_config, seed_list
+from .tasks import seed_list
 
 __all__ = ["AGENTS", "ALWAYSSAFE_AGENT", "run_compare", "run_configuration"]
 
@@ -221,7 +223,7 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
                              + [c.result_path(out) for c in configs])
     where: dict[str, Any] = {"env_id": env_id} if setup is None else \
         {"setup": setup, "setup_args": dict(args)}
-    _check_config(out, {**where, "episodes": int(episodes),
+    check_config(out, {**where, "episodes": int(episodes),
                         "confidence": confidence.to_dict(), "fallback": fallback})
     finished: dict[int, CompareRun] = {}
     damaged: list[DamagedFileError] = []

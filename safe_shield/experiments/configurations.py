@@ -20,8 +20,8 @@ import numpy as np
 from .._io import read_sealed, write_sealed
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
 from ..errors import DamagedFileError
+from .compare_results import CompareRun
 from .problem import SetupArgs, sorted_setup_args
-from .report import CompareRun
 
 __all__ = ["Configuration", "read_result", "write_result"]
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from .. import SafeWrapper
 from ..agents import TabularAgent
+from ..shield import SafeWrapper
 from .builders import log_if_slow
 
 __all__ = ["Episode", "run_episode"]

@@ -42,10 +42,6 @@ from .tasks import COLUMNS, TASK_COLUMNS, Task, UserSource, planned_confidence, 
 
 __all__ = ["run_experiment"]
 
-#: compare.py's old name of :func:`~.config_file.check_config` (it imports it, and
-#: :func:`~.tasks.seed_list`, from here until it imports them from their homes).
-_check_config = check_config
-
 #: The files of a setup's folder besides its tasks'.
 _SETUP_FILES = ("config.json", "episodes.csv", "summary.csv", "figure.png")
 
