@@ -8,7 +8,9 @@
   folder's settings; :mod:`.runner`: :func:`run_experiment`, the tasks of some setups and seeds
   and their aggregates;
 - :mod:`.compare`: shielded versus unshielded SB3 agents (plain and Lagrangian) and
-  AlwaysSafe, with and without mixing (:func:`run_compare`);
+  AlwaysSafe, with and without mixing (:func:`run_compare`), composed of :mod:`.problem` (the
+  env or user setup it runs on) and :mod:`.configurations` (its configurations and their
+  result files), training through :mod:`safe_shield.integrations.sb3`;
 - :mod:`.user_setup`: a user's own problem (:class:`UserSetup`, :func:`load_setup`), which both
   commands take as ``--setup module:function``;
 - :mod:`.executors`: where jobs of both run (in-process, local process pool, Ray);
