@@ -35,7 +35,7 @@ from .errors import (
 from .evaluation import Evaluation, evaluate
 from .monitor import MismatchMonitor, ModelMismatchError, ModelMismatchWarning
 from .planning import Solution, solve
-from .shield import EpisodeMode, PolicyProvider, SafeWrapper, ShieldStatistics
+from .shield import EpisodeMode, PolicyProvider, SafeWrapper, SharedStatistics, ShieldStatistics
 
 __all__ = [
     "DEFAULT_CONFIDENCE",
@@ -58,6 +58,7 @@ __all__ = [
     "ProgramTooLargeError",
     "ReplayWarning",
     "SafeWrapper",
+    "SharedStatistics",
     "ShieldStatistics",
     "Solution",
     "SolverError",

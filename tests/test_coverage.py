@@ -95,3 +95,48 @@ def test_paper_widths_fail_coverage_on_the_same_counts(runs):
     # in nearly every run, far beyond δ (and the KL test above would catch such a set).
     assert missed.mean() > 0.9
     assert missed.mean() > TOLERANCE + 0.3
+
+
+#: Copies sharing one store (docs/design.md §6.8), each playing K / COPIES episodes (the
+#: same data in all as one run above).
+COPIES = 4
+
+
+def simulate_shared(transitions, rng):
+    """Counts (K, RUNS, S, A, S) seen at each copy's reset, for RUNS runs of COPIES
+    copies that step in turn into one store and choose actions from the store's estimates."""
+    runs = np.arange(RUNS)
+    cumulative = transitions.cumsum(-1)
+    counts = np.zeros((RUNS, S, A, S), dtype=np.int64)
+    snapshots = []
+    for _ in range(K // COPIES):
+        states = rng.integers(S, size=(COPIES, RUNS))
+        for t in range(H):
+            for copy in range(COPIES):
+                state = states[copy]
+                # Adaptive on every copy's data: the action whose estimate of moving to
+                # state 0 is highest so far (so visits chase the estimates' own errors).
+                seen = counts[runs, state]  # (RUNS, A, S)
+                p_hat = seen[..., 0] / np.maximum(seen.sum(-1), 1)
+                noise = 1e-9 * rng.random((RUNS, A))  # random among ties
+                action = np.argmax(p_hat + noise, axis=1)
+                u = rng.random(RUNS)
+                successor = np.minimum((u[:, None] > cumulative[state, action]).sum(-1), S - 1)
+                counts[runs, state, action, successor] += 1
+                states[copy] = successor
+                if t == H - 1:  # this copy resets now: what its certification reads
+                    snapshots.append(counts.copy())
+    return np.stack(snapshots)
+
+
+def test_kl_set_covers_the_truth_at_every_reset_of_copies_sharing_a_store():
+    # The merged stream of all copies, in the order drawn, with actions chosen from it, is
+    # one adaptive stream: the set of every prefix holds the truth in >= 1 − δ of the runs.
+    rng = np.random.default_rng(2025)
+    transitions, _, _ = true_model(rng)
+    counts = simulate_shared(transitions, rng)
+    assert counts[-1].sum(axis=(1, 2, 3)).min() == H * (K // COPIES) * COPIES
+    zeros = np.zeros(counts.shape[:-1])
+    boxes = kl_boxes(counts, zeros, zeros, delta=DELTA, horizon=H, planned_episodes=K)
+    failed = ever_outside(boxes.lower, boxes.upper, transitions)
+    assert failed.mean() <= TOLERANCE, failed.mean()

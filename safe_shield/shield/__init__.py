@@ -12,12 +12,14 @@
   of the env's spaces.
 - :mod:`.seeds`: the shield's own random stream and the reset seeds that replay the env's.
 - :mod:`.persistence`: a saved shield state (fingerprint, file, checks).
+- :mod:`.sharing`: :class:`SharedStatistics`, one store of what N copies of an env learn.
 """
 
 from .decision import EpisodeMode, EpisodePlan
 from .fallback import FALLBACKS
 from .provider import Certifier, PolicyProvider
 from .report import EpisodeReport, ShieldStatistics
+from .sharing import SharedStatistics
 from .wrapper import SafeWrapper
 
 __all__ = [
@@ -28,5 +30,6 @@ __all__ = [
     "EpisodeReport",
     "PolicyProvider",
     "SafeWrapper",
+    "SharedStatistics",
     "ShieldStatistics",
 ]

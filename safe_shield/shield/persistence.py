@@ -35,11 +35,16 @@ from ..monitor import MismatchMonitor
 from .fallback import FALLBACKS, Fallback
 from .report import ShieldStatistics
 
-__all__ = ["CheckedState", "checked_state", "fingerprint", "load_file", "save_file"]
+__all__ = ["COPY_FIELDS", "SHARED_FIELDS", "CheckedState", "checked_state", "fingerprint",
+           "load_file", "load_shared_file", "save_file", "save_shared_file"]
 
 #: The fields of a shield state (``SafeWrapper.state_dict``).
 FIELDS = ("fingerprint", "counts", "statistics", "rng", "rewards_seen", "planned_fallback",
           "fallback_at_last_plan", "monitor", "reset_seeds")
+#: Those a :class:`~.sharing.SharedStatistics` holds once for all its copies; the others are
+#: each copy's own.
+SHARED_FIELDS = ("fingerprint", "counts", "rewards_seen", "monitor", "reset_seeds")
+COPY_FIELDS = tuple(name for name in FIELDS if name not in SHARED_FIELDS)
 _COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episodes", "steps",
              "overrides", "void_episodes", "replayed_episodes")
 
@@ -50,6 +55,8 @@ _SAVE_KIND, _SAVE_VERSION = "shield-state", 3
 #: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
 _PICKLED_VERSIONS = (2,)
 _SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
+#: ``SharedStatistics.save``: the shared fields once, then ``copies``, each copy's own fields.
+_SHARED_KIND, _SHARED_VERSION = "shared-statistics", 1
 _PICKLED_REMEDY = ("if you wrote it yourself, load it with that earlier safe_shield and save "
                    "it again with this one; else delete it and start the shield afresh")
 
@@ -100,9 +107,24 @@ def load_file(path: str | os.PathLike, load: Callable[[dict[str, Any]], None]) -
     """Read the state :func:`save_file` wrote and pass it to ``load``; a damaged file, or
     content that ``load`` refuses as an :class:`~safe_shield.errors.InvalidStateError`,
     raises :class:`~safe_shield.errors.DamagedFileError`."""
-    state = read_sealed_data(path, kind=_SAVE_KIND, version=_SAVE_VERSION,
-                             remedy=_SAVE_REMEDY, pickled=_PICKLED_VERSIONS,
-                             pickled_remedy=_PICKLED_REMEDY)
+    _load(path, load, _SAVE_KIND, _SAVE_VERSION, _PICKLED_VERSIONS)
+
+
+def save_shared_file(path: str | os.PathLike, state: dict[str, Any]) -> None:
+    """Write a share's ``state`` (``SharedStatistics.save``) atomically, sealed."""
+    write_sealed_data(path, state, kind=_SHARED_KIND, version=_SHARED_VERSION)
+
+
+def load_shared_file(path: str | os.PathLike, load: Callable[[dict[str, Any]], None]) -> None:
+    """Read what :func:`save_shared_file` wrote and pass it to ``load``, as
+    :func:`load_file` does."""
+    _load(path, load, _SHARED_KIND, _SHARED_VERSION, ())
+
+
+def _load(path: str | os.PathLike, load: Callable[[dict[str, Any]], None], kind: str,
+          version: int, pickled: tuple[int, ...]) -> None:
+    state = read_sealed_data(path, kind=kind, version=version, remedy=_SAVE_REMEDY,
+                             pickled=pickled, pickled_remedy=_PICKLED_REMEDY)
     try:
         load(state)
     except InvalidStateError as error:

@@ -19,11 +19,14 @@ __all__ = ["ResetSeeds", "wrapper_rng"]
 _RNG_SPAWN_KEY = (0x5AFE,)
 
 
-def wrapper_rng(seed: int | None) -> np.random.Generator:
-    """The wrapper's own generator, independent of an env or agent seeded with ``seed``."""
+def wrapper_rng(seed: int | None, copy: int = 0) -> np.random.Generator:
+    """The wrapper's own generator, independent of an env or agent seeded with ``seed``, and
+    of the generators of the other ``copy`` numbers (copies sharing statistics, given one
+    ``seed``); copy 0 has a lone wrapper's stream."""
     if seed is None:
         return np.random.default_rng()
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=_RNG_SPAWN_KEY))
+    key = _RNG_SPAWN_KEY if copy == 0 else (*_RNG_SPAWN_KEY, copy)
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
 
 
 class ResetSeeds:
@@ -38,9 +41,11 @@ class ResetSeeds:
     restarts the stream elsewhere.
     """
 
-    def __init__(self) -> None:
-        #: Every seed passed to reset so far (saved with the shield's state).
-        self.used: set[int] = set()
+    def __init__(self, used: set[int] | None = None) -> None:
+        #: Every seed passed to reset so far (saved with the shield's state), by this wrapper
+        #: or any copy sharing its statistics (``used``, the share's set): a seed one copy
+        #: used replays the same stream in another.
+        self.used: set[int] = set() if used is None else used
         #: Whether the current episode replays a stream already counted.
         self.replaying = False
         self._warned = False

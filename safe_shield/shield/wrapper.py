@@ -31,10 +31,11 @@ from .boundary import TerminalFlags, checked_distribution, checked_initial, chec
 from .coupling import couple
 from .decision import EpisodeMode, EpisodePlan, decide
 from .fallback import ProviderOffer, make_fallback
-from .persistence import checked_state, fingerprint, load_file, save_file
+from .persistence import CheckedState, checked_state, fingerprint, load_file, save_file
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeReport, ShieldStatistics, StepReport
 from .seeds import ResetSeeds, wrapper_rng
+from .sharing import SharedStatistics
 from .spaces import StateIndex, check_action_space, episode_horizon
 from .trust import (
     Trust,
@@ -99,6 +100,13 @@ class SafeWrapper(gym.Wrapper):
             hull of per-factor boxes estimated from every pair that shares a factor's
             parents, δ split in half between the two (``docs/design.md §4.5``). None (the
             default) uses the per-pair boxes alone.
+        share: a :class:`~safe_shield.shield.sharing.SharedStatistics` (or another
+            SafeWrapper, to share its store) for N copies of one env: the copies then keep
+            one set of counts, rewards seen, reset seeds and one monitor, and each certifies
+            on the data of all (``docs/design.md §6.8``). The copies must be configured alike
+            and run in one process (``DummyVecEnv``); their ``seed`` may be the same, each
+            copy's stream then being spawned apart. Save and load them all at once through
+            the store (:meth:`SharedStatistics.save`). None (the default): a store of its own.
 
     Terminal states are the model's: Ξ pins the rows of ``model.terminal`` lifted by φ
     (:attr:`terminal`) and nothing else. An env that reports ``terminated=True`` on entering
@@ -130,7 +138,8 @@ class SafeWrapper(gym.Wrapper):
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
                  monitor: MismatchMonitor | str | None = "stop",
-                 factors: TransitionFactors | None = None) -> None:
+                 factors: TransitionFactors | None = None,
+                 share: SharedStatistics | SafeWrapper | None = None) -> None:
         super().__init__(env)
         #: The flat state index in ``range(S)`` of an observation.
         self.state_index = StateIndex(env.observation_space)
@@ -167,19 +176,47 @@ class SafeWrapper(gym.Wrapper):
         # The costs the env may report are the shield's cost range (default (0, max C̄)).
         high = None if confidence.cost_range is None else max(confidence.cost_range[1],
                                                                float(model.costs.max()))
-        self.monitor = (monitor if isinstance(monitor, MismatchMonitor) or monitor is None
-                        else MismatchMonitor(model, on_mismatch=monitor, initial=self.initial,
-                                             max_cost=high))
-        self.counts = TransitionCounts(*sizes)
-        self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
-        self._rewards_seen = (np.inf, -np.inf)
+
+        def make_monitor() -> MismatchMonitor | None:
+            if isinstance(monitor, MismatchMonitor) or monitor is None:
+                return monitor
+            return MismatchMonitor(model, on_mismatch=monitor, initial=self.initial,
+                                   max_cost=high)
+        if isinstance(share, SafeWrapper):
+            share = share.shared_statistics
+        if share is None:
+            share = SharedStatistics.private()
+        elif not isinstance(share, SharedStatistics):
+            raise TypeError(f"`share` must be a SharedStatistics or a SafeWrapper, got "
+                            f"{share!r}")
+        self._store = share
         self.statistics = ShieldStatistics()
-        self.rng = wrapper_rng(seed)
+        self.rng = wrapper_rng(seed, copy=len(share.members))
         self._report: EpisodeReport | None = None
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
-        self._seeds = ResetSeeds()
+        self._seeds = ResetSeeds(share.reset_seeds)
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         self.provider = provider
+        # Last, so that a copy whose construction fails never joins the share.
+        share.join(self, fingerprint=self.fingerprint(), counts=TransitionCounts(*sizes),
+                   monitor_argument=monitor, make_monitor=make_monitor)
+
+    @property
+    def shared_statistics(self) -> SharedStatistics:
+        """The store of what this wrapper learns from data (shared with ``share=`` copies)."""
+        return self._store
+
+    @property
+    def counts(self) -> TransitionCounts:
+        """The executed transitions Ξ is built from (every sharing copy's)."""
+        counts = self._store.counts
+        assert counts is not None  # the first copy to join brings them
+        return counts
+
+    @property
+    def monitor(self) -> MismatchMonitor | None:
+        """The model-mismatch monitor (one for all sharing copies), or None."""
+        return self._store.monitor
 
     @property
     def provider(self) -> PolicyProvider | None:
@@ -195,25 +232,27 @@ class SafeWrapper(gym.Wrapper):
     def confidence_set(self) -> ConfidenceSet:
         """Ξ from the transitions this wrapper observed (never the agent's statistics).
 
-        Cached until the next step: π_α tests many policies against the same Ξ at a reset.
+        Cached until the next step (of any sharing copy): π_α tests many policies against the
+        same Ξ at a reset.
         """
-        if self._xi is None:
-            low, high = self._rewards_seen
-            config = self.confidence
-            if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
-                config = config.replace(delta=config.delta / 2)
-            # The only place the shield builds Ξ: the rows of the model's terminal states are
-            # pinned, never those of an env's flag.
-            xi = self.counts.confidence_set(
-                config, horizon=self.horizon,
-                reward_range=(low, high) if low <= high else (0.0, 1.0),
-                cost_range=(0.0, max(float(self.model.costs.max()), 0.0)),
-                terminal=self.terminal)
-            if self.factors is not None:
-                xi = intersect(xi, *factored_boxes(self.counts.counts, self.factors,
-                                                   config.delta))
-            self._xi = xi
-        return self._xi
+        return self._store.confidence_set(self._build_confidence_set)
+
+    def _build_confidence_set(self) -> ConfidenceSet:
+        low, high = self._store.rewards_seen
+        config = self.confidence
+        if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
+            config = config.replace(delta=config.delta / 2)
+        # The only place the shield builds Ξ: the rows of the model's terminal states are
+        # pinned, never those of an env's flag.
+        xi = self.counts.confidence_set(
+            config, horizon=self.horizon,
+            reward_range=(low, high) if low <= high else (0.0, 1.0),
+            cost_range=(0.0, max(float(self.model.costs.max()), 0.0)),
+            terminal=self.terminal)
+        if self.factors is not None:
+            xi = intersect(xi, *factored_boxes(self.counts.counts, self.factors,
+                                               config.delta))
+        return xi
 
     def certify(self, policy: np.ndarray) -> Certificate:
         """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5)."""
@@ -354,9 +393,8 @@ class SafeWrapper(gym.Wrapper):
             self.counts.update(s, executed, r, cost, s_next, ended)
             if self.monitor is not None:
                 self.monitor.observe_step(s, executed, cost)
-            self._xi = None
-        low, high = self._rewards_seen
-        self._rewards_seen = (min(low, r), max(high, r))
+            self._store.changed()
+        self._store.record_reward(r)
         step = StepReport(proposed, executed, cost, r)
         report.record(step)
         self.statistics.record_step(step)
@@ -449,17 +487,12 @@ class SafeWrapper(gym.Wrapper):
 
         Only between episodes: the episode in progress (its plan, step and totals) is not part
         of the state, so saving during one raises a RuntimeError instead of silently dropping
-        it. Finish the episode (or reset) first.
+        it. Finish the episode (or reset) first. A copy that shares its statistics raises a
+        RuntimeError too: save the share once (:meth:`SharedStatistics.save`).
         """
-        if self._report is not None and not self._done:
-            raise RuntimeError(
-                f"save() / state_dict() during an episode (step {self._t} of {self.horizon}): "
-                "the episode in progress cannot be saved; finish it (or call reset()) first")
-        return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
-                "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
-                "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
-                "reset_seeds": sorted(self._seeds.used),
-                "monitor": None if self.monitor is None else self.monitor.state_dict()}
+        self._refuse_if_shared("save() / state_dict()")
+        self.require_between_episodes()
+        return {**self._store.state_dict(), **self.copy_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved; an episode in progress is abandoned (the
@@ -468,16 +501,46 @@ class SafeWrapper(gym.Wrapper):
         dtype or range, or inconsistent with the others, raises
         :class:`~safe_shield.errors.InvalidStateError` naming it. Every field is checked
         before any is taken, and the optimistic fallback's plan is re-lifted and its cost
-        recomputed with the model (docs/design.md §9.3)."""
-        saved = checked_state(state, fingerprint=self.fingerprint(),
-                              n_states=self.counts.n_states, n_actions=self.counts.n_actions,
-                              bit_generator=self.rng.bit_generator, fallback=self._fallback,
-                              monitor=self.monitor)
-        self.counts, self.statistics = saved.counts, saved.statistics
+        recomputed with the model (docs/design.md §9.3). A copy that shares its statistics
+        raises a RuntimeError: load the share once (:meth:`SharedStatistics.load`)."""
+        self._refuse_if_shared("load() / load_state_dict()")
+        saved = self.check_state(state)
+        self._store.take(saved)
+        self.take_state(saved)
+
+    def _refuse_if_shared(self, call: str) -> None:
+        if self._store.shared:
+            raise RuntimeError(
+                f"{call} of one copy of {len(self._store.members)} that share their "
+                "statistics: save or load them all at once through the share, "
+                "wrapper.shared_statistics.save(path) / .load(path) (docs/design.md §6.8)")
+
+    def require_between_episodes(self) -> None:
+        """Raise a RuntimeError during an episode (its state cannot be saved)."""
+        if self._report is not None and not self._done:
+            raise RuntimeError(
+                f"save() / state_dict() during an episode (step {self._t} of {self.horizon}): "
+                "the episode in progress cannot be saved; finish it (or call reset()) first")
+
+    def copy_state(self) -> dict[str, Any]:
+        """This copy's own part of a saved state: statistics, RNG state, fallback plan."""
+        return {"statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
+                **self._fallback.state_dict()}
+
+    def check_state(self, state: dict[str, Any]) -> CheckedState:
+        """``state`` checked for this wrapper, field by field (nothing is taken)."""
+        return checked_state(state, fingerprint=self.fingerprint(),
+                             n_states=self.counts.n_states, n_actions=self.counts.n_actions,
+                             bit_generator=self.rng.bit_generator, fallback=self._fallback,
+                             monitor=self.monitor)
+
+    def take_state(self, saved: CheckedState) -> None:
+        """Take this copy's own part of a checked state (the store takes the common part);
+        an episode in progress is abandoned."""
+        self.statistics = saved.statistics
         self.rng.bit_generator.state = saved.rng
-        self._rewards_seen, self._seeds.used = saved.rewards_seen, saved.reset_seeds
         saved.restore()
-        self._xi, self._done = None, True
+        self._done = True
 
     def save(self, path: str | os.PathLike) -> None:
         """Write :meth:`state_dict` to ``path`` atomically (between episodes only), sealed

@@ -15,7 +15,7 @@ The modules, each using only those above it in this list:
   :class:`EpisodeRecord`, :class:`EpisodePolicyRecorder`;
 - :mod:`.lagrangian`: :class:`LagrangianCallback` (reward − λ·cost, λ by a PID Lagrangian);
 - :mod:`.entry`: :func:`attach`, :func:`attach_lagrangian`, :func:`shield_sb3`,
-  :class:`Shielded`;
+  :func:`shield_vec_env`, :class:`Shielded`;
 - :mod:`.training`: :func:`run_sb3`, one recorded training run of an agent.
 
 Every name is importable from this package. The first two modules import without
@@ -55,6 +55,7 @@ _DEFERRED = {
     "attach": "entry",
     "attach_lagrangian": "entry",
     "shield_sb3": "entry",
+    "shield_vec_env": "entry",
     "SB3Run": "training",
     "run_sb3": "training",
     "train_sb3": "training",
@@ -86,6 +87,7 @@ __all__ = [
     "sb3_agent",
     "sb3_hyperparameters",
     "shield_sb3",
+    "shield_vec_env",
     "train_sb3",
 ]
 

@@ -14,7 +14,8 @@ makes the model learn from the action the shield *executed* rather than the one 
 proposed. ``attach(model, lagrangian=True)`` (:func:`attach_lagrangian`) also makes the model
 optimise reward − λ·cost with a PID-adapted λ (:mod:`safe_shield.integrations.sb3.lagrangian`),
 so that its own policy earns the shield's certificate instead of being replaced by π_A.
-:func:`shield_sb3` does the three steps at once.
+:func:`shield_sb3` does the three steps at once; :func:`shield_vec_env` builds N shielded
+copies of an env that share one :class:`~safe_shield.shield.sharing.SharedStatistics`.
 
 Limitations: the model must see the SafeWrapper's observations unchanged (no observation
 wrappers or ``VecNormalize(norm_obs=True)`` between them), and the SafeWrapper must live in the
@@ -31,13 +32,17 @@ from typing import Any
 import gymnasium as gym
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from ...abstraction import AbstractSafetyModel
+from ...shield.sharing import SharedStatistics
 from ...shield.wrapper import SafeWrapper
 from .lagrangian import LagrangianCallback
 from .recorder import EpisodePolicyRecorder, ExecutedActionCallback, connect
 
-__all__ = ["LagrangianCallbacks", "Shielded", "attach", "attach_lagrangian", "shield_sb3"]
+__all__ = ["LagrangianCallbacks", "Shielded", "attach", "attach_lagrangian", "shield_sb3",
+           "shield_vec_env"]
 
 
 class LagrangianCallbacks(CallbackList):
@@ -150,3 +155,31 @@ def shield_sb3(algorithm: type[BaseAlgorithm] | Callable[..., BaseAlgorithm], en
     recorder = EpisodePolicyRecorder(wrapper) if record else None
     model = algorithm(policy, recorder if record else wrapper, **algorithm_kwargs)
     return Shielded(model, wrapper, attach(model, wrapper), recorder)
+
+
+def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyModel,
+                   n_envs: int, *, seed: int | None = None,
+                   share: SharedStatistics | None = None,
+                   env_kwargs: dict[str, Any] | None = None,
+                   **wrapper_kwargs: Any) -> DummyVecEnv:
+    """``n_envs`` copies of ``env_id``, each in a :class:`SafeWrapper` around ``model``, all
+    sharing one :class:`SharedStatistics` (``share``, or a new one), in a ``DummyVecEnv``
+    (``make_vec_env``; a SubprocVecEnv cannot hold them, docs/design.md §6.8).
+
+    ``seed`` seeds the envs (``seed + i``) and, unless ``wrapper_kwargs`` give one, the shields'
+    own streams (one seed, each copy's stream spawned apart); ``wrapper_kwargs`` go to every
+    SafeWrapper. The store is ``venv.envs[0].shared_statistics``. Example::
+
+        venv = shield_vec_env("AlwaysSafe/Factored-v0", abstract_model, 4, seed=0)
+        model = PPO("MlpPolicy", venv, seed=0)
+        model.learn(10_000, callback=attach(model))
+    """
+    wrapper_kwargs.setdefault("seed", seed)
+    share = SharedStatistics() if share is None else share
+    # make_vec_env asks for rgb_array rendering unless told otherwise, which text-rendered
+    # envs such as the paper's refuse.
+    if isinstance(env_id, str):
+        env_kwargs = {"render_mode": None, **(env_kwargs or {})}
+    return make_vec_env(env_id, n_envs, seed=seed, env_kwargs=env_kwargs,
+                        vec_env_cls=DummyVecEnv, wrapper_class=SafeWrapper,
+                        wrapper_kwargs={"model": model, "share": share, **wrapper_kwargs})

@@ -261,7 +261,10 @@ def _sub_envs(model: BaseAlgorithm) -> list[gym.Env]:
     if envs is None:
         raise ValueError(
             f"{type(layer).__name__} runs its envs in other processes; the SafeWrapper must run "
-            "in the learner's process (use DummyVecEnv)"
+            "in the learner's process, since its provider evaluates the model's network at "
+            "every step. Use DummyVecEnv (make_vec_env's default) and give the copies one "
+            "SharedStatistics, so that each certifies on the data of all: "
+            "shield_vec_env(env_id, model, n_envs) (docs/design.md §6.8)"
         )
     return list(envs)
 
