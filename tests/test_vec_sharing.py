@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import pickle
 import sys
 from pathlib import Path
@@ -28,9 +29,12 @@ from safe_shield import (  # noqa: E402
 from safe_shield.counts import TransitionCounts  # noqa: E402
 from safe_shield.errors import DamagedFileError  # noqa: E402
 from safe_shield.integrations.sb3 import attach, shield_vec_env  # noqa: E402
+from safe_shield.monitor import ModelMismatchError, ModelMismatchWarning  # noqa: E402
 from safe_shield.shield.seeds import wrapper_rng  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "shield"))
+from test_monitor_wiring import _wrong_model  # noqa: E402
 from vec_sharing import certification_run, violations  # noqa: E402
 
 FACTORED = "AlwaysSafe/Factored-v0"
@@ -162,6 +166,25 @@ def test_a_differently_configured_copy_is_refused() -> None:
     assert shared.members == (a,)  # no refused copy joined
 
 
+def test_the_copies_monitor_one_model_and_all_stop_once_it_is_found_wrong() -> None:
+    # The copies' visits add up in one test: the wrong row is found on the data of both, and
+    # after that no copy starts an episode (monitor="stop", docs/design.md §6.4).
+    shared = SharedStatistics()
+    copies = []
+    for _ in range(2):
+        env = gym.make(FACTORED)
+        copies.append(SafeWrapper(env, _wrong_model(env), seed=0, share=shared))
+    with pytest.warns(ModelMismatchWarning, match="abstract state 0"):
+        for k in range(200):
+            play(copies[k % 2], seed=k)
+            if copies[0].monitor.detected:
+                break
+    assert 0 < copies[0].statistics.episodes and 0 < copies[1].statistics.episodes
+    for wrapper in copies:
+        with pytest.raises(ModelMismatchError):
+            wrapper.reset()
+
+
 def test_a_seed_one_copy_used_is_a_replay_in_another() -> None:
     # reset(seed=3) restarts the env's stream: the second copy would read the same draws.
     (a, b), shared = factored_copies(2, seed=0)
@@ -185,6 +208,7 @@ def test_save_once_and_load_into_all_copies(tmp_path) -> None:
         play(a, seed=10 + k)
         play(b, seed=20 + k)
     play(b, seed=30)
+    a.reset(seed=40)  # begun but not stepped: left out of the state
     path = tmp_path / "share.state"
     shared.save(path)
     with pytest.raises(RuntimeError, match="shared_statistics.save"):
@@ -199,6 +223,10 @@ def test_save_once_and_load_into_all_copies(tmp_path) -> None:
     (e,), alone = factored_copies(1)
     with pytest.raises(StateMismatchError, match="holds 2 copies, this one 1"):
         alone.load(path)
+    b.reset(seed=41)
+    b.step(0)
+    with pytest.raises(RuntimeError, match="during an episode"):
+        shared.save(tmp_path / "mid.state")
 
 
 def test_a_bad_copy_field_is_named_and_nothing_is_taken() -> None:
@@ -234,6 +262,27 @@ def test_a_share_cannot_cross_processes() -> None:
     with pytest.raises(TypeError, match="cannot be sent to another process"):
         make_vec_env(FACTORED, 2, vec_env_cls=SubprocVecEnv, wrapper_class=SafeWrapper,
                      wrapper_kwargs={"model": model, "share": SharedStatistics()})
+
+
+def _join_in_child(shared: SharedStatistics, answers) -> None:
+    env = gym.make(FACTORED)
+    try:
+        SafeWrapper(env, AbstractSafetyModel.from_env(env), share=shared)
+        answers.put("joined")
+    except RuntimeError as error:
+        answers.put(str(error))
+
+
+def test_a_share_inherited_by_a_forked_worker_refuses_its_copies() -> None:
+    shared = SharedStatistics()
+    context = multiprocessing.get_context("fork")
+    answers = context.Queue()
+    child = context.Process(target=_join_in_child, args=(shared, answers))
+    child.start()
+    answer = answers.get(timeout=60)
+    child.join(timeout=60)
+    assert "created in another process" in answer and "DummyVecEnv" in answer
+    assert shared.members == ()
 
 
 def test_make_vec_env_and_attach_train_one_store() -> None:

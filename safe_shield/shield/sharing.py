@@ -49,8 +49,9 @@ class Member(Protocol):
     def take_state(self, saved: CheckedState) -> None:
         """Take the copy's own part of a checked state."""
 
-    def require_between_episodes(self) -> None:
-        """Raise unless no episode is in progress."""
+    def require_between_episodes(self, *, unstepped: bool = False) -> None:
+        """Raise unless no episode is in progress (or, with ``unstepped``, none has
+        stepped)."""
 
 
 class SharedStatistics:
@@ -164,11 +165,14 @@ class SharedStatistics:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the share once, atomically: the common data and each copy's own state
-        (statistics, RNG, fallback plan), between episodes of every copy."""
+        (statistics, RNG, fallback plan). No copy may be inside an episode that has stepped;
+        one that was only reset (as a DummyVecEnv leaves every copy after SB3's ``learn``)
+        is left out, and the loaded copies start with a reset: its start and reset seed are
+        recorded already, and nothing else of it happened."""
         if not self._members:
             raise RuntimeError("no SafeWrapper shares these statistics yet: nothing to save")
         for member in self._members:
-            member.require_between_episodes()
+            member.require_between_episodes(unstepped=True)
         save_shared_file(path, {**self.state_dict(),
                                 "copies": [m.copy_state() for m in self._members]})
 

@@ -515,9 +515,10 @@ class SafeWrapper(gym.Wrapper):
                 "statistics: save or load them all at once through the share, "
                 "wrapper.shared_statistics.save(path) / .load(path) (docs/design.md §6.8)")
 
-    def require_between_episodes(self) -> None:
-        """Raise a RuntimeError during an episode (its state cannot be saved)."""
-        if self._report is not None and not self._done:
+    def require_between_episodes(self, *, unstepped: bool = False) -> None:
+        """Raise a RuntimeError during an episode (its state cannot be saved); ``unstepped``
+        accepts an episode that has taken no step yet (the state then leaves it out)."""
+        if self._report is not None and not self._done and not (unstepped and self._t == 0):
             raise RuntimeError(
                 f"save() / state_dict() during an episode (step {self._t} of {self.horizon}): "
                 "the episode in progress cannot be saved; finish it (or call reset()) first")
