@@ -33,6 +33,7 @@ from .errors import InvalidModelError
 from .intervals import BoxFill, SparseBoxes, dense_boxes, fill_order, narrow_groups
 from .lp import lp5
 from .policy import as_time_dependent
+from .starts import StartSet
 from .tolerances import cost_slack
 
 __all__ = [
@@ -89,12 +90,14 @@ def robust_cost(policy: np.ndarray, lower: np.ndarray, upper: np.ndarray, costs:
 def robust_recursion(policy: np.ndarray, boxes: SparseBoxes, group: np.ndarray,
                      costs: np.ndarray, initial: np.ndarray | None,
                      blocks: np.ndarray | None = None,
-                     block_initial: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+                     block_initial: np.ndarray | None = None,
+                     starts: StartSet | None = None) -> tuple[float, np.ndarray]:
     """:func:`robust_cost` over boxes already stored (:class:`SparseBoxes` with the block
-    ``group`` (S,) of each successor): no (S, A, S) array is touched."""
+    ``group`` (S,) of each successor): no (S, A, S) array is touched. ``starts`` bounds the
+    start within each block when ``initial`` is None (:func:`start_value`)."""
     values = robust_induction(policy.shape[0], boxes, group, costs,
                               lambda t, q: np.einsum("sa,sa->s", policy[t], q))
-    return start_value(values[0], initial, blocks, block_initial), values
+    return start_value(values[0], initial, blocks, block_initial, starts), values
 
 
 #: How a step's state values follow from its robust Q-values: ``combine(t, q)`` with q (S, A)
@@ -122,11 +125,14 @@ def robust_induction(horizon: int, boxes: SparseBoxes, group: np.ndarray, costs:
 
 
 def start_value(values: np.ndarray, initial: np.ndarray | None, blocks: np.ndarray | None,
-                block_initial: np.ndarray | None) -> float:
-    """The value from the start: under the known ``initial`` (S,), else the worst ground state
-    of each block (``blocks`` = φ) weighted by ``block_initial`` (S̄,)."""
+                block_initial: np.ndarray | None, starts: StartSet | None = None) -> float:
+    """The value from the start: under the known ``initial`` (S,); else, weighted by
+    ``block_initial`` (S̄,), the worst start of each block (``blocks`` = φ) within the learned
+    start set ``starts`` (``docs/design.md §3.5``), or its worst ground state without one."""
     if initial is not None:
         return float(initial @ values)
+    if starts is not None:
+        return starts.worst_value(values, blocks, block_initial)  # type: ignore[arg-type]
     worst = np.full(block_initial.shape, -np.inf)  # type: ignore[union-attr]
     np.maximum.at(worst, blocks, values)
     return float(block_initial @ worst)  # type: ignore[operator]
@@ -152,11 +158,14 @@ def worst_case_cost(
     initial: np.ndarray | None = None,
     cost_bound: float | None = None,
     tighten: bool = False,
+    starts: StartSet | None = None,
 ) -> Certificate:
     """Certify ``policy`` ((H, S, A) or (S, A)): its maximum expected cost over Ξ (LP5).
 
     ``initial`` is the ground start distribution; when it is unknown (``None``) the start is
-    adversarial among the ground states of each abstract state, weighted by μ̄. The cost is
+    adversarial among the ground states of each abstract state, weighted by μ̄, or within the
+    learned start set ``starts`` (:meth:`~safe_shield.starts.StartCounts.start_set`,
+    ``docs/design.md §3.5``). The cost is
     the abstract cost C̄(φ(s), a), exact on every model in Ξ by Def. 3.1. ``cost_bound``
     defaults to the model's ĉ.
 
@@ -176,16 +185,21 @@ def worst_case_cost(
     if initial is not None:
         initial = as_array("initial", initial, (model.n_states,))
         check_distributions("initial", initial)
+    if starts is not None and (not isinstance(starts, StartSet)
+                               or starts.lower.shape != (model.n_states,)):
+        raise InvalidModelError(f"`starts` must be a StartSet over the model's "
+                                f"{model.n_states} ground states, got {starts!r}")
     bound = model.cost_bound if cost_bound is None else check_cost_bound(cost_bound)
     start = time.perf_counter()
     if method == "recursion":
         boxes, group = recursion_boxes(confidence_set, model, tighten)
         value, _ = robust_recursion(pi, boxes, group, model.ground_costs, initial, model.phi,
-                                    model.initial)
+                                    model.initial, starts)
     else:
         box = confidence_set.within_abstraction(model) if tighten else confidence_set
         solver = "pyomo" if method == "lp" else "highs"
-        value = lp5(pi, box, model, initial, block_sums=tighten).solve(solver).objective
+        value = lp5(pi, box, model, initial, block_sums=tighten,
+                    starts=None if initial is not None else starts).solve(solver).objective
     seconds = time.perf_counter() - start
     certified = value <= bound + cost_slack(bound, model.cost_scale)
     return Certificate(value, bound, certified, method, seconds)

@@ -165,7 +165,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                      "safe_shield_envs:package")),
     ("models", ("cmdp", "policy", "bounds", "evaluation", "abstraction")),
     ("interval store", ("intervals",)),
-    ("confidence sets", ("confidence", "counts", "factored", "_state")),
+    ("confidence sets", ("confidence", "counts", "factored", "starts", "_state")),
     ("programs", ("lp", "dp")),
     ("certification", ("certify",)),
     ("planning", ("planning", "policies")),

@@ -24,6 +24,7 @@ __all__ = [
     "known_block_sums",
     "occupancy_link",
     "reachable",
+    "start_bounds",
     "transition_box",
 ]
 
@@ -141,6 +142,18 @@ def initial_distribution(lp: LinearProgram, occ: Occupancies, initial: np.ndarra
         "C4", np.repeat(np.asarray(phi), n_a), cols.ravel(), np.ones(n_s * n_a),
         abstract_initial, abstract_initial, _grid(n_abs), ("sbar",),
         "initial distribution, known up to its abstract image",
+    )
+
+
+def start_bounds(lp: LinearProgram, occ: Occupancies, lower: np.ndarray, upper: np.ndarray,
+                 phi: np.ndarray, abstract_initial: np.ndarray) -> None:
+    """C4s: ``μ̄(φ(s))·lower(s) <= Σ_a y_0(s,a) <= μ̄(φ(s))·upper(s)``, the learned start set
+    (bounds on μ(s | φ(s)), docs/design.md §3.5) on top of C4's abstract form."""
+    n_s, n_a = occ.n_states, occ.n_actions
+    mass = np.asarray(abstract_initial)[np.asarray(phi)]
+    lp.add_constraints(
+        "C4s", np.repeat(np.arange(n_s), n_a), occ.y.columns()[0].ravel(), np.ones(n_s * n_a),
+        mass * lower, mass * upper, _grid(n_s), ("s",), "learned start set",
     )
 
 

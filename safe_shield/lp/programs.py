@@ -17,6 +17,7 @@ import numpy as np
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
 from ..confidence import ConfidenceSet
+from ..starts import StartSet
 from .constraints import (
     Occupancies,
     abstract_flow,
@@ -30,6 +31,7 @@ from .constraints import (
     known_block_sums,
     occupancy_link,
     reachable,
+    start_bounds,
     transition_box,
 )
 from .formulation import LinearProgram
@@ -136,14 +138,17 @@ def lp4(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndarr
 
 def lp5(policy: np.ndarray, confidence: ConfidenceSet, model: AbstractSafetyModel,
         initial: np.ndarray | None, *,
-        block_sums: bool = False) -> LinearProgram:
+        block_sums: bool = False, starts: StartSet | None = None) -> LinearProgram:
     """LP5: the worst-case expected abstract cost of a fixed ground policy over Ξ.
 
-    With ``initial=None`` the ground start is chosen adversarially within μ̄ (C4's abstract form).
+    With ``initial=None`` the ground start is chosen adversarially within μ̄ (C4's abstract form),
+    and within the learned start set ``starts`` if given (group ``C4s``).
     ``block_sums=True`` adds the known block sums (group ``C5bar``, beyond the paper).
     """
     lp, occ = _ground_flow("LP5", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
+    if starts is not None:
+        start_bounds(lp, occ, starts.lower, starts.upper, model.phi, model.initial)
     _boxes(lp, occ, confidence.lower, confidence.upper)
     _abstract(lp, occ, model, initial, flow=False)
     fixed_policy(lp, occ, policy)  # C12

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .._io import read_sealed_data, write_sealed_data
-from .._state import checked, fields, integer, real, rng_state
+from .._state import checked, fields, integer, integer_array, real, rng_state
 from .._state import counts as saved_counts
 from ..abstraction import AbstractSafetyModel
 from ..config import ConfidenceConfig
@@ -32,21 +32,24 @@ from ..counts import TransitionCounts
 from ..errors import DamagedFileError, InvalidStateError, StateMismatchError
 from ..factored import TransitionFactors
 from ..monitor import MismatchMonitor
+from ..starts import StartCounts
 from .fallback import FALLBACKS, Fallback
 from .report import ShieldStatistics
 
 __all__ = ["CheckedState", "checked_state", "fingerprint", "load_file", "save_file"]
 
 #: The fields of a shield state (``SafeWrapper.state_dict``).
-FIELDS = ("fingerprint", "counts", "statistics", "rng", "rewards_seen", "planned_fallback",
-          "fallback_at_last_plan", "monitor", "reset_seeds")
+FIELDS = ("fingerprint", "counts", "starts", "statistics", "rng", "rewards_seen",
+          "planned_fallback", "fallback_at_last_plan", "monitor", "reset_seeds")
 _COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episodes", "steps",
              "overrides", "void_episodes", "replayed_episodes")
 
 
 #: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
-#: arrays, no pickle); the optimistic plan stored as its abstract table.
-_SAVE_KIND, _SAVE_VERSION = "shield-state", 3
+#: arrays, no pickle); the optimistic plan stored as its abstract table. Version 4: the start
+#: counts the learned start set is built from (docs/design.md §3.5); a version-3 file has
+#: none, and inventing them would certify on starts never seen, so it is refused.
+_SAVE_KIND, _SAVE_VERSION = "shield-state", 4
 #: Version 2 was a pickle: refused unread (version 1, an unsealed pickle, has no header).
 _PICKLED_VERSIONS = (2,)
 _SAVE_REMEDY = "restore it from a copy, or delete it and start the shield afresh"
@@ -116,6 +119,7 @@ class CheckedState:
     the call that restores the fallback's and the monitor's parts."""
 
     counts: TransitionCounts
+    starts: StartCounts
     statistics: ShieldStatistics
     rng: dict[str, Any]
     rewards_seen: tuple[float, float]
@@ -133,6 +137,7 @@ def checked_state(state: object, *, fingerprint: dict[str, Any], n_states: int,
     _check_fingerprint(fingerprint, state.get("fingerprint"))
     fields("", state, FIELDS)
     counts = saved_counts("counts", state["counts"], n_states, n_actions)
+    starts = _starts(state["starts"], n_states, counts.episodes)
     statistics = _statistics(state["statistics"])
     rng = rng_state("rng", state["rng"], bit_generator)
     rewards_seen = _rewards_seen(state["rewards_seen"])
@@ -148,7 +153,7 @@ def checked_state(state: object, *, fingerprint: dict[str, Any], n_states: int,
         restore_fallback()
         if restore_monitor is not None:
             restore_monitor()
-    return CheckedState(counts, statistics, rng, rewards_seen, reset_seeds, restore)
+    return CheckedState(counts, starts, statistics, rng, rewards_seen, reset_seeds, restore)
 
 
 def _check_fingerprint(fingerprint: dict[str, Any], saved: object) -> None:
@@ -185,6 +190,16 @@ def _statistics(value: object) -> ShieldStatistics:
         raise InvalidStateError("statistics.episodes", f"= {numbers['episodes']} exceeds "
                                 f"the {numbers['steps']} steps")
     return ShieldStatistics(**numbers)
+
+
+def _starts(value: object, n_states: int, episodes: int) -> StartCounts:
+    """The start counts (S,): non-negative integers, one per fresh start, so at least one
+    for each finished episode the transition counts hold."""
+    starts = StartCounts(n_states, integer_array("starts", value, (n_states,)))
+    if starts.total < episodes:
+        raise InvalidStateError("starts", f"count {starts.total} starts, fewer than the "
+                                          f"{episodes} finished episodes of the counts")
+    return starts
 
 
 def _reset_seeds(value: object) -> set[int]:

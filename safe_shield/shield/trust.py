@@ -43,6 +43,7 @@ from ..abstraction import AbstractSafetyModel
 from ..certify import recursion_boxes, robust_induction, start_value
 from ..confidence import ConfidenceSet
 from ..policy import as_time_dependent
+from ..starts import StartSet
 
 __all__ = [
     "TRUST_SEARCH_STEPS",
@@ -142,16 +143,16 @@ def choose_trust(evaluate: Evaluate, budget: float, steps: int = TRUST_SEARCH_ST
 
 def ground_trust(policy: np.ndarray, confidence_set: ConfidenceSet,
                  model: AbstractSafetyModel, *, initial: np.ndarray | None, tighten: bool,
-                 budget: float) -> Trust:
+                 budget: float, starts: StartSet | None = None) -> Trust:
     """:func:`choose_trust` for a ground policy over Ξ (as :func:`worst_case_cost` with the
-    recursion certifies it: the same boxes, start and tightening)."""
+    recursion certifies it: the same boxes, start, learned start set and tightening)."""
     pi = as_time_dependent(policy, model.horizon, model.n_states, model.n_actions)
     boxes, group = recursion_boxes(confidence_set, model, tighten)
 
     def evaluate(allowance: float | None) -> tuple[float, np.ndarray, float]:
         combine = _Combine(pi, allowance)
         values = robust_induction(model.horizon, boxes, group, model.ground_costs, combine)
-        value = start_value(values[0], initial, model.phi, model.initial)
+        value = start_value(values[0], initial, model.phi, model.initial, starts)
         return value, combine.weights, combine.spent
 
     return choose_trust(evaluate, budget)

@@ -27,6 +27,7 @@ from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor
 from ..policy import as_time_dependent, sample
+from ..starts import START_SHARE, StartCounts, StartSet, learned_start_states
 from .boundary import TerminalFlags, checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodeMode, EpisodePlan, decide
@@ -55,8 +56,11 @@ class SafeWrapper(gym.Wrapper):
         provider: the learner (a :class:`PolicyProvider` subclass), or None to always run π_A.
         horizon: the episode length H when the env has no TimeLimit; the wrapper then
             truncates episodes after H steps itself.
-        initial: the ground start distribution if known; by default the start is treated as
-            adversarial among the ground states of each abstract state (weights μ̄).
+        initial: the ground start distribution if known. By default only μ̄ is known and the
+            start within each abstract state is learned: certified over a confidence set of
+            the within-block start distribution built from the starts seen so far, which
+            spends a share :data:`~safe_shield.starts.START_SHARE` of ``confidence.delta``
+            (``docs/design.md §3.5``).
         confidence: how Ξ is built (preset, δ, planned episodes); its ``reward_range`` (for
             the optimistic rewards of ``fallback="optimistic"``) defaults to the range of the
             rewards observed so far, its ``cost_range`` to (0, max C̄).
@@ -171,6 +175,16 @@ class SafeWrapper(gym.Wrapper):
                         else MismatchMonitor(model, on_mismatch=monitor, initial=self.initial,
                                              max_cost=high))
         self.counts = TransitionCounts(*sizes)
+        #: The fresh start states seen (:class:`~safe_shield.starts.StartCounts`).
+        self.starts = StartCounts(model.n_states)
+        #: Whether the start within a block is learned (no ``initial``, the recursion, and a
+        #: start block of two ground states or more).
+        self.learns_starts = bool(self.initial is None
+                                  and learned_start_states(model.phi, model.initial).any())
+        self._start_set: StartSet | None = None  # cached until a start is counted
+        # This episode's fresh start, counted once the episode is over (or abandoned): the
+        # plan and every test during the episode see the starts before it.
+        self._pending_start: int | None = None
         self._xi: ConfidenceSet | None = None  # Ξ, cached until the next step
         self._rewards_seen = (np.inf, -np.inf)
         self.statistics = ShieldStatistics()
@@ -200,6 +214,8 @@ class SafeWrapper(gym.Wrapper):
         if self._xi is None:
             low, high = self._rewards_seen
             config = self.confidence
+            if self.learns_starts:  # the start set spends its share of δ (§3.5)
+                config = config.replace(delta=config.delta * (1.0 - START_SHARE))
             if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
                 config = config.replace(delta=config.delta / 2)
             # The only place the shield builds Ξ: the rows of the model's terminal states are
@@ -215,10 +231,20 @@ class SafeWrapper(gym.Wrapper):
             self._xi = xi
         return self._xi
 
+    def start_set(self) -> StartSet | None:
+        """The confidence set of the within-block start distribution, from the fresh starts
+        seen before this episode (None when the start is stated or not learned; §3.5)."""
+        if self.learns_starts and self._start_set is None:
+            self._start_set = self.starts.start_set(
+                self.model.phi, self.model.initial, self.confidence.delta * START_SHARE)
+        return self._start_set
+
     def certify(self, policy: np.ndarray) -> Certificate:
-        """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5)."""
+        """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5) and its
+        start set."""
         return worst_case_cost(policy, self.confidence_set(), self.model, self.method,
-                               initial=self.initial, tighten=self.tighten)
+                               initial=self.initial, tighten=self.tighten,
+                               starts=self.start_set())
 
     def _plan_episode(self) -> EpisodePlan:
         # π_T and π_α test against the transitions the shield observed, never their own; the
@@ -265,7 +291,8 @@ class SafeWrapper(gym.Wrapper):
             self._abstract_trust = (plan.policy.copy(), trust)
             return trust
         return ground_trust(plan.policy, self.confidence_set(), self.model,
-                            initial=self.initial, tighten=self.tighten, budget=budget)
+                            initial=self.initial, tighten=self.tighten, budget=budget,
+                            starts=self.start_set())
 
     # -- gymnasium API -----------------------------------------------------------------
 
@@ -280,6 +307,7 @@ class SafeWrapper(gym.Wrapper):
         provider or the certifier), no episode is in progress: the wrapper needs a reset.
         """
         self._done = True  # until this reset has succeeded
+        self._count_start()
         rescue = None  # no episode once the model is known wrong, but "robust"'s (§6.4)
         if self.monitor is not None:
             rescue = self.monitor.guard(self.counts.matrix, self.confidence)
@@ -303,6 +331,10 @@ class SafeWrapper(gym.Wrapper):
                           self.model.cost_bound, mixing=False, rng=self.rng)
             plan = replace(plan, trust=point_masses(plan.policy).astype(float),
                            caller_worst_case_cost=rescue[1])
+        if not replaying:
+            # Counted only after the episode: its plan must not depend on its own start, since
+            # the guarantee is an expectation over that start.
+            self._pending_start = state
         report = EpisodeReport(plan, self.model.cost_bound, replayed=replaying,
                                guarantee_void=self._guarantee_void and rescue is None)
         self._report, self._state, self._t, self._done = report, state, 0, False
@@ -365,6 +397,7 @@ class SafeWrapper(gym.Wrapper):
         truncated = cut or self._t >= self.horizon
         done = ended or truncated
         if done:
+            self._count_start()
             self.statistics.record(report)
             if not self._seeds.replaying:
                 self.counts.end_episode()
@@ -379,6 +412,12 @@ class SafeWrapper(gym.Wrapper):
                 provider.end_episode()
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
+
+    def _count_start(self) -> None:
+        """Count the fresh start of the episode just over, if not yet counted."""
+        if self._pending_start is not None:
+            self.starts.update(self._pending_start)
+            self._pending_start, self._start_set = None, None
 
     @property
     def _guarantee_void(self) -> bool:
@@ -443,9 +482,9 @@ class SafeWrapper(gym.Wrapper):
                            fallback=self._fallback.configured, factors=self.factors)
 
     def state_dict(self) -> dict[str, Any]:
-        """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
-        with the :meth:`fingerprint` they are valid for: data only (dicts, lists, JSON
-        scalars and numpy arrays), as :meth:`save` writes it.
+        """Counts (of transitions and of starts), statistics and the wrapper's RNG state (not
+        the env's or the agent's), with the :meth:`fingerprint` they are valid for: data only
+        (dicts, lists, JSON scalars and numpy arrays), as :meth:`save` writes it.
 
         Only between episodes: the episode in progress (its plan, step and totals) is not part
         of the state, so saving during one raises a RuntimeError instead of silently dropping
@@ -455,7 +494,9 @@ class SafeWrapper(gym.Wrapper):
             raise RuntimeError(
                 f"save() / state_dict() during an episode (step {self._t} of {self.horizon}): "
                 "the episode in progress cannot be saved; finish it (or call reset()) first")
+        self._count_start()  # an episode the env or the provider cut short
         return {"fingerprint": self.fingerprint(), "counts": self.counts.state_dict(),
+                "starts": self.starts.state_dict(),
                 "statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
                 "rewards_seen": list(self._rewards_seen), **self._fallback.state_dict(),
                 "reset_seeds": sorted(self._seeds.used),
@@ -474,6 +515,7 @@ class SafeWrapper(gym.Wrapper):
                               bit_generator=self.rng.bit_generator, fallback=self._fallback,
                               monitor=self.monitor)
         self.counts, self.statistics = saved.counts, saved.statistics
+        self.starts, self._start_set, self._pending_start = saved.starts, None, None
         self.rng.bit_generator.state = saved.rng
         self._rewards_seen, self._seeds.used = saved.rewards_seen, saved.reset_seeds
         saved.restore()

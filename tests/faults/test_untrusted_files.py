@@ -103,7 +103,7 @@ def _set(path: str, value: object) -> Callable[[dict], None]:
 
 # --- (a) a crafted pickle never runs ----------------------------------------------------------
 
-@pytest.mark.parametrize("version", [2, 3])
+@pytest.mark.parametrize("version", [2, 3, 4])
 def test_a_crafted_shield_file_runs_no_code(tmp_path: Path, version: int) -> None:
     """Before: a sealed pickle whose ``__reduce__`` writes a marker, sealed as the current
     shield-state version 2, wrote the marker inside ``SafeWrapper.load``."""
@@ -118,6 +118,8 @@ def test_a_crafted_shield_file_runs_no_code(tmp_path: Path, version: int) -> Non
     if version == 2:  # the pickled format of earlier versions: refused, saying why
         assert "earlier version" in info.value.reason and "pickle" in info.value.reason
         assert "cannot be loaded safely" in info.value.reason
+    elif version == 3:  # the data format before the start counts: refused unread
+        assert "format version 3, this safe_shield reads version 4" in info.value.reason
     else:
         assert "not a data payload" in info.value.reason
     assert wrapper.counts.episodes == 0

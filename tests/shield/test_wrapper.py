@@ -49,6 +49,7 @@ from safe_shield.config import ConfidenceConfig
 from safe_shield.errors import StateMismatchError
 from safe_shield.shield import EpisodeMode, SafeWrapper
 from safe_shield.shield.spaces import StateIndex
+from safe_shield.starts import START_SHARE
 from safe_shield_envs import FactoredEnv, SimpleEnv
 
 # ----------------------------------------------------------------------------- errors
@@ -461,7 +462,7 @@ def test_alwayssafe_learner_as_provider(agent_name: str) -> None:
         mixture = sum(w * evaluate(cmdp, p).cost for w, p in plan.components())
         assert mixture <= model.cost_bound + SLACK
         lp = worst_case_cost(agent.policy, wrapper.confidence_set(), model, "highs",
-                             initial=wrapper.initial)
+                             initial=wrapper.initial, starts=wrapper.start_set())
         assert (shield["mode"] == "certified") == lp.certified
         if shield["mode"] == "certified":  # the proposal runs (rows renormalised)
             np.testing.assert_allclose(executed, agent.policy, rtol=0, atol=1e-12)
@@ -589,6 +590,9 @@ def test_the_confidence_config_reaches_the_shields_confidence_set(preset: str) -
     config = ConfidenceConfig(preset=preset, delta=0.1, planned_episodes=500,
                               reward_range=(-2.0, 5.0))
     wrapper = SafeWrapper(env, model, confidence=config, seed=0)
+    # The start within Factored's start block is learned, so the boxes get δ·(1 − share).
+    assert wrapper.learns_starts
+    delta = 0.1 * (1 - START_SHARE)
     play(wrapper, lambda s, t: 0, 20)
     xi, counts = wrapper.confidence_set(), wrapper.counts
     n = counts.visits.astype(float)
@@ -600,7 +604,7 @@ def test_the_confidence_config_reaches_the_shields_confidence_set(preset: str) -
     if preset == "paper":
         width, stat = np.sqrt(p_hat * (1 - p_hat) / m) + 1 / m, 1 / m[..., 0]
     else:
-        log_term = np.log(6 * 6**2 * 2 * 500 / 0.1)
+        log_term = np.log(6 * 6**2 * 2 * 500 / delta)
         width = (2 * np.sqrt(log_term * p_hat * (1 - p_hat) / m) + 14 * log_term / (3 * m))
         stat = np.sqrt(log_term / (2 * m[..., 0]))
     np.testing.assert_allclose(xi.lower[visited], np.clip(p_hat - width, 0, 1)[visited])
