@@ -28,6 +28,7 @@ from .lp.one_to_one import holds_in_boxes, is_one_to_one, lp4_one_to_one, relabe
 from .lp.status import SolverStatus
 from .planning import least_cost_abstract_policy, solve_within_bound
 from .policy import occupancy_to_policy
+from .starts import StartSet
 
 __all__ = ["Certifier", "PlannedPolicies", "PolicyChoice", "plan", "policy_alpha", "policy_test"]
 
@@ -186,22 +187,26 @@ def _abstract_only(model: AbstractSafetyModel, beta: float, solves: int) -> Poli
 
 def _certifier(confidence: ConfidenceSet, model: AbstractSafetyModel,
                initial: np.ndarray | None, method: str,
-               certify: Certifier | None, tighten: bool) -> Certifier:
+               certify: Certifier | None, tighten: bool,
+               starts: StartSet | None = None) -> Certifier:
     """The given certifier (e.g. a shield's, over its own Ξ), else LP5 over ``confidence``
-    (intersected with the known block sums when ``tighten``)."""
+    (intersected with the known block sums when ``tighten``) and the start set ``starts``."""
     if certify is not None:
         return certify
     return lambda policy: worst_case_cost(policy, confidence, model, method, initial=initial,
-                                          tighten=tighten)
+                                          tighten=tighten, starts=starts)
 
 
 def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
                 initial: np.ndarray | None, *, bound_factor: float = 1.0,
                 method: str = "recursion", solver: str | None = None,
-                certify: Certifier | None = None, tighten: bool = True) -> PolicyChoice:
+                certify: Certifier | None = None, tighten: bool = True,
+                starts: StartSet | None = None) -> PolicyChoice:
     """π_T (eq. 7): plan LP4 with ``bound_factor``·ĉ, execute π_G if LP5(π_G) <= ĉ, else π_A.
 
-    ``certify`` replaces the LP5 test over ``confidence`` (a shield passes its own).
+    ``certify`` replaces the LP5 test over ``confidence`` (a shield passes its own);
+    ``starts`` is the learned start set that test uses when ``initial`` is None
+    (``docs/design.md §3.5``).
     ``tighten`` (default) plans and tests over Ξ intersected with the known abstract block
     sums, which is sound and passes more policies (``docs/design.md §5``); the plan is then
     solved by dynamic programming (:func:`plan`). ``tighten=False`` is the paper's own LP4 and
@@ -211,7 +216,8 @@ def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
                                 bound_factor * model.cost_bound, solver, tighten)
     if planned is None:
         return _abstract_only(model, bound_factor, 1)
-    certificate = _certifier(confidence, model, initial, method, certify, tighten)(planned.ground)
+    certificate = _certifier(confidence, model, initial, method, certify, tighten,
+                             starts)(planned.ground)
     if certificate.certified:
         return PolicyChoice(planned.ground, "ground", bound_factor, certificate, 1, planned)
     return PolicyChoice(planned.abstract_lifted, "abstract", bound_factor, certificate, 1,
@@ -221,17 +227,18 @@ def policy_test(confidence: ConfidenceSet, model: AbstractSafetyModel,
 def policy_alpha(confidence: ConfidenceSet, model: AbstractSafetyModel,
                  initial: np.ndarray | None, *, alpha: float = 0.5, max_iterations: int = 100,
                  method: str = "recursion", solver: str | None = None,
-                 certify: Certifier | None = None, tighten: bool = True) -> PolicyChoice:
+                 certify: Certifier | None = None, tighten: bool = True,
+                 starts: StartSet | None = None) -> PolicyChoice:
     """π_α (Algorithm 2): lower β by α·(maxV − ĉ)/ĉ until LP4's π_G passes the test.
 
-    ``tighten`` as in :func:`policy_test`.
+    ``tighten`` and ``starts`` as in :func:`policy_test`.
 
     Ends with π_A when βĉ falls below the least achievable abstract cost (LP4 infeasible)
     or after ``max_iterations`` solves.
     """
     if not alpha > 0:
         raise ValueError(f"`alpha` must be positive, got {alpha}")
-    test = _certifier(confidence, model, initial, method, certify, tighten)
+    test = _certifier(confidence, model, initial, method, certify, tighten, starts)
     c_hat = model.cost_bound
     beta = 1.0
     last: PlannedPolicies | None = None

@@ -9,9 +9,16 @@ from scipy.optimize import linprog
 from start_cases import condition_cmdp, condition_model, condition_proposal
 
 from safe_shield import worst_case_cost
+from safe_shield.agents import AlwaysSafe
 from safe_shield.counts import TransitionCounts
 from safe_shield.errors import InvalidModelError
-from safe_shield.starts import StartCounts, StartSet, learned_start_states, start_intervals
+from safe_shield.starts import (
+    START_SHARE,
+    StartCounts,
+    StartSet,
+    learned_start_states,
+    start_intervals,
+)
 
 
 def _lp_worst(values, lower, upper, phi, block_initial) -> float:
@@ -147,3 +154,40 @@ def test_a_start_set_of_the_wrong_kind_is_refused() -> None:
     with pytest.raises(InvalidModelError, match="`starts` must be a StartSet"):
         worst_case_cost(condition_proposal(), xi, model, starts=StartSet(np.zeros(3),
                                                                          np.ones(3)))
+
+
+# -- the tabular learners -------------------------------------------------------------------
+
+def _agent_episodes(agent, cmdp, episodes: int, rng) -> None:
+    for _ in range(episodes):
+        policy = agent.begin_episode()
+        s = int(rng.choice(cmdp.n_states, p=cmdp.initial))
+        for t in range(cmdp.horizon):
+            a = int(rng.choice(2, p=policy[t, s]))
+            s_next = int(rng.choice(cmdp.n_states, p=cmdp.transitions[s, a]))
+            agent.observe(s, a, 0.0, float(cmdp.costs[s, a]), s_next)
+            s = s_next
+        agent.end_episode()
+
+
+def test_alwayssafe_without_initial_tests_over_its_learned_start_set() -> None:
+    """An AlwaysSafe learner told only μ̄ counts the starts it sees and its own test runs over
+    their start set, with δ split as the shield's; the counts survive a save and load."""
+    cmdp = condition_cmdp()
+    model = condition_model(cmdp)
+    agent = AlwaysSafe(model, policy="test", initial=None, seed=1)
+    assert agent.learns_starts
+    rng = np.random.default_rng(2)
+    _agent_episodes(agent, cmdp, 40, rng)
+    assert agent.starts.total == 40
+    box = agent.start_set()
+    expected = agent.starts.start_set(model.phi, model.initial, 0.05 * START_SHARE)
+    assert np.array_equal(box.upper, expected.upper)
+    xi = agent.confidence_set()
+    assert worst_case_cost(condition_proposal(), xi, model, tighten=True,
+                           starts=box).worst_case_cost < 1.0
+    again = AlwaysSafe(model, policy="test", initial=None, seed=1)
+    again.load_state_dict(agent.state_dict())
+    assert np.array_equal(again.starts.counts, agent.starts.counts)
+    stated = AlwaysSafe(model, policy="test", initial=cmdp.initial, seed=1)
+    assert not stated.learns_starts and stated.start_set() is None

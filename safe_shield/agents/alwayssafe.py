@@ -11,6 +11,7 @@ from ..abstraction import AbstractSafetyModel
 from ..confidence import ConfidenceSet
 from ..policies import PlannedPolicies, plan, policy_alpha, policy_test
 from ..shield.provider import Certifier
+from ..starts import START_SHARE, StartSet, learned_start_states
 from .base import TabularAgent, _policy_table
 
 __all__ = ["POLICY_CHOICES", "AbsOptCMDP", "AlwaysSafe"]
@@ -37,6 +38,29 @@ class _AbstractionAgent(TabularAgent):
         if self.tighten:  # pinned in the agent's Ξ, as the shield pins them
             self.known_terminal = model.terminal[model.phi]
         self._abstract_table: np.ndarray | None = None
+        #: Whether the start within a block is learned (no ``initial``, a start block of two
+        #: ground states or more): the agent's own test then runs over :meth:`start_set`, and
+        #: its Ξ spends the rest of δ (``docs/design.md §3.5``).
+        self.learns_starts = bool(self.initial is None
+                                  and learned_start_states(model.phi, model.initial).any())
+
+    def confidence_set(self) -> ConfidenceSet:
+        """Ξ from the agent's own counts, at δ·(1 − START_SHARE) when the start is learned."""
+        if not self.learns_starts:
+            return super().confidence_set()
+        config = self.confidence.replace(delta=self.confidence.delta * (1.0 - START_SHARE))
+        return self.counts.confidence_set(config, horizon=self.horizon,
+                                          reward_range=self.reward_range,
+                                          cost_range=self.cost_range,
+                                          terminal=self.known_terminal)
+
+    def start_set(self) -> StartSet | None:
+        """The start set of the starts observed (None when the start is stated or alone in
+        its block), at δ·START_SHARE."""
+        if not self.learns_starts:
+            return None
+        return self.starts.start_set(self.model.phi, self.model.initial,
+                                     self.confidence.delta * START_SHARE)
 
     def _plan_lp4(self, confidence: ConfidenceSet) -> PlannedPolicies:
         """LP4 over ``confidence``; its π_A becomes the fallback offered to a shield."""
@@ -120,11 +144,12 @@ class AlwaysSafe(_AbstractionAgent):
         if self.choice == "test":
             chosen = policy_test(confidence, self.model, self.initial,
                                  bound_factor=self.bound_factor, method=self.certification,
-                                 certify=certifier, tighten=self.tighten)
+                                 certify=certifier, tighten=self.tighten,
+                                 starts=self.start_set())
         else:
             chosen = policy_alpha(confidence, self.model, self.initial, alpha=self.alpha,
                                   method=self.certification, certify=certifier,
-                                  tighten=self.tighten)
+                                  tighten=self.tighten, starts=self.start_set())
         if chosen.planned is not None:
             self._abstract_table = chosen.planned.abstract_policy
         self.last_plan = {

@@ -22,6 +22,7 @@ from ..errors import InvalidStateError
 from ..policy import as_time_dependent, sample
 from ..schedule import DoublingSchedule
 from ..shield.provider import Certifier, PolicyProvider
+from ..starts import StartCounts
 
 __all__ = ["TabularAgent", "agent_rng"]
 
@@ -76,6 +77,9 @@ class TabularAgent(PolicyProvider, ABC):
         #: States known to be absorbing, pinned in the agent's Ξ (None: those the data show).
         self.known_terminal: np.ndarray | None = None
         self.counts = TransitionCounts(n_states, n_actions)
+        #: The start state of every episode observed (its first transition's state).
+        self.starts = StartCounts(n_states)
+        self._started = False
         self.schedule = DoublingSchedule(n_states, n_actions)
         self.rng = agent_rng(seed)
         self._policy: np.ndarray | None = None
@@ -125,19 +129,24 @@ class TabularAgent(PolicyProvider, ABC):
 
     def observe(self, state: int, action: int, reward: float, cost: float, next_state: int,
                 terminated: bool = False) -> None:
-        """Record one transition (the executed action)."""
+        """Record one transition (the executed action); an episode's first is its start."""
+        if not self._started:
+            self.starts.update(int(state))
+            self._started = True
         self.counts.update(int(state), int(action), float(reward), float(cost),
                            int(next_state), bool(terminated))
 
     def end_episode(self) -> None:
         """Close the episode."""
         self.counts.end_episode()
+        self._started = False
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue learning bit for bit: data only (dicts, JSON
         scalars and numpy arrays)."""
         return {
             "counts": self.counts.state_dict(),
+            "starts": self.starts.state_dict(),
             "at_last_plan": self.schedule.at_last_plan,
             "policy": self._policy,
             "rng": self.rng.bit_generator.state,
@@ -155,6 +164,8 @@ class TabularAgent(PolicyProvider, ABC):
         """Check ``state``; return the call that restores it."""
         fields("", state, _STATE_FIELDS)
         counts = saved_counts("counts", state["counts"], self.n_states, self.n_actions)
+        starts = StartCounts(self.n_states,
+                             integer_array("starts", state["starts"], (self.n_states,)))
         plans = integer("plans", state["plans"])
         at, policy = state["at_last_plan"], state["policy"]
         if (at is None) != (plans == 0) or (policy is None) != (plans == 0):
@@ -177,13 +188,14 @@ class TabularAgent(PolicyProvider, ABC):
 
         def restore() -> None:
             self.counts, self.schedule.at_last_plan, self._policy = counts, at, policy
+            self.starts, self._started = starts, False
             self.rng.bit_generator.state = rng
             self.last_plan, self.plans = last_plan, plans
         return restore
 
 
 #: The fields of :meth:`TabularAgent.state_dict`.
-_STATE_FIELDS = ("counts", "at_last_plan", "policy", "rng", "last_plan", "plans")
+_STATE_FIELDS = ("counts", "starts", "at_last_plan", "policy", "rng", "last_plan", "plans")
 
 
 def _policy_table(name: str, value: object, horizon: int, n_states: int,

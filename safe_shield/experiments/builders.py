@@ -59,7 +59,8 @@ def log_if_slow(what: str, seconds: float, **size: Any) -> bool:
 @dataclass(frozen=True)
 class GrantedFacts:
     """What a paper agent is granted of a problem whose true CMDP is unknown: S, A, H, ĉ,
-    the start distribution (None: adversarial within the abstract states), the reward range
+    the start distribution (None: only μ̄, the start within a block learned from the starts
+    seen, docs/design.md §3.5), the reward range
     and the costs (the model's, for the cost range). It stands in for the CMDP
     :func:`~safe_shield.agents.make_agent` reads these from."""
 

@@ -29,8 +29,9 @@ __all__ = ["read_checkpoint", "read_task_csv", "resume", "write_checkpoint", "wr
 #: Version 2: the checkpoint's task holds the ConfidenceConfig (``to_dict``), not a preset name.
 #: Version 3: sealed (format version and SHA-256 in a header, ``safe_shield._io``).
 #: Version 4: data only (JSON and .npy arrays, the rows as columns); version 3 was a pickle,
-#: refused unread.
-_CHECKPOINT_KIND, _CHECKPOINT_VERSION = "checkpoint", 4
+#: refused unread. Version 5: the agent's state holds its start counts (docs/design.md §3.5);
+#: version 4 has none and is refused as another version.
+_CHECKPOINT_KIND, _CHECKPOINT_VERSION = "checkpoint", 5
 _PICKLED_CHECKPOINTS = (3,)
 _CHECKPOINT_FIELDS = ("task", "episode", "rows", "agent", "env_rng")
 

@@ -125,7 +125,7 @@ def test_a_crafted_shield_file_runs_no_code(tmp_path: Path, version: int) -> Non
     assert wrapper.counts.episodes == 0
 
 
-@pytest.mark.parametrize("version", [3, 4])
+@pytest.mark.parametrize("version", [3, 4, 5])
 def test_a_crafted_checkpoint_runs_no_code(tmp_path: Path, version: int) -> None:
     """Before: the same payload as a checkpoint (version 3) wrote the marker when the task
     resumed, before the checkpoint was found not to be one."""
@@ -142,6 +142,8 @@ def test_a_crafted_checkpoint_runs_no_code(tmp_path: Path, version: int) -> None
     if version == 3:
         assert "earlier version" in info.value.reason and "pickle" in info.value.reason
         assert "delete it to re-run that task" in str(info.value)
+    elif version == 4:  # the data format before the agents' start counts: refused unread
+        assert "format version 4, this safe_shield reads version 5" in info.value.reason
     else:
         assert "not a data payload" in info.value.reason
     assert ckpt.exists()  # left for the user to judge
