@@ -31,6 +31,7 @@ from safe_shield.errors import DamagedFileError  # noqa: E402
 from safe_shield.integrations.sb3 import attach, shield_vec_env  # noqa: E402
 from safe_shield.monitor import ModelMismatchError, ModelMismatchWarning  # noqa: E402
 from safe_shield.shield.seeds import wrapper_rng  # noqa: E402
+from safe_shield.starts import START_SHARE  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "shield"))
@@ -101,8 +102,11 @@ class StreamLog(PolicyProvider):
             replay.update(*transition)
         rewards = [t[2] for t in self.log]
         assert (self.store.counts.matrix != replay.matrix).nnz == 0
+        config = wrapper.confidence
+        if wrapper.learns_starts:  # the start set's share of δ (design §3.5)
+            config = config.replace(delta=config.delta * (1.0 - START_SHARE))
         expected = replay.confidence_set(
-            wrapper.confidence, horizon=wrapper.horizon,
+            config, horizon=wrapper.horizon,
             reward_range=(min(rewards), max(rewards)) if rewards else (0.0, 1.0),
             cost_range=(0.0, float(wrapper.model.costs.max())), terminal=wrapper.terminal)
         xi = wrapper.confidence_set()

@@ -2,9 +2,10 @@
 
 Every :class:`~safe_shield.shield.SafeWrapper` keeps what it learns from data in a
 :class:`SharedStatistics`: the transition counts Ξ is built from (with the episode count), the
-rewards seen, the reset seeds used, the mismatch monitor, and Ξ itself, cached until the counts
-change. A wrapper built alone has a store of its own; wrappers built with ``share=`` the same
-store (or one another) read and write one store, so each copy certifies on the data of all.
+fresh start states (§3.5), the rewards seen, the reset seeds used, the mismatch monitor, and Ξ
+and the start set, each cached until its data change. A wrapper built alone has a store of its
+own; wrappers built with ``share=`` the same store (or one another) read and write one store,
+so each copy certifies on the data of all.
 
 Why that is sound: the copies step one after another in one process, so their transitions
 form one stream in the order they are drawn, and the n-th transition of a pair (s, a) in it is
@@ -26,6 +27,7 @@ from ..confidence import ConfidenceSet
 from ..counts import TransitionCounts
 from ..errors import InvalidStateError, StateMismatchError
 from ..monitor import MismatchMonitor
+from ..starts import StartCounts, StartSet
 from .persistence import (
     COPY_FIELDS,
     SHARED_FIELDS,
@@ -77,10 +79,12 @@ class SharedStatistics:
         #: Whether the store is a lone wrapper's own (never passed by a caller).
         self._private = False
         self.counts: TransitionCounts | None = None
+        self.starts: StartCounts | None = None
         self.monitor: MismatchMonitor | None = None
         self.rewards_seen: tuple[float, float] = (math.inf, -math.inf)
         self.reset_seeds: set[int] = set()
         self._xi: ConfidenceSet | None = None
+        self._start_set: StartSet | None = None
 
     @classmethod
     def private(cls) -> SharedStatistics:
@@ -100,10 +104,11 @@ class SharedStatistics:
         return not self._private
 
     def join(self, member: Member, *, fingerprint: dict[str, Any], counts: TransitionCounts,
-             monitor_argument: object, make_monitor: Callable[[], MismatchMonitor | None]
-             ) -> None:
+             starts: StartCounts, monitor_argument: object,
+             make_monitor: Callable[[], MismatchMonitor | None]) -> None:
         """Add ``member`` (configured as ``fingerprint`` says, with ``monitor_argument``) as
-        copy ``len(members)``. The first member brings the empty ``counts`` and its monitor."""
+        copy ``len(members)``. The first member brings the empty ``counts`` and ``starts`` and
+        its monitor."""
         if os.getpid() != self._pid:
             raise RuntimeError(
                 "this SharedStatistics was created in another process: copies that share one "
@@ -112,7 +117,7 @@ class SharedStatistics:
         if self._fingerprint is None:
             self._fingerprint = fingerprint
             self._monitor_argument = monitor_argument
-            self.counts, self.monitor = counts, make_monitor()
+            self.counts, self.starts, self.monitor = counts, starts, make_monitor()
         else:
             if fingerprint != self._fingerprint:
                 differences = "; ".join(
@@ -137,6 +142,18 @@ class SharedStatistics:
             self._xi = build()
         return self._xi
 
+    def start_set(self, build: Callable[[], StartSet]) -> StartSet:
+        """The start set, built by ``build`` once per counted start."""
+        if self._start_set is None:
+            self._start_set = build()
+        return self._start_set
+
+    def count_start(self, state: int) -> None:
+        """Count the fresh start ``state`` of an episode whose plan is made."""
+        assert self.starts is not None
+        self.starts.update(state)
+        self._start_set = None
+
     def changed(self) -> None:
         """The counts or rewards changed: Ξ must be rebuilt."""
         self._xi = None
@@ -148,15 +165,19 @@ class SharedStatistics:
 
     def state_dict(self) -> dict[str, Any]:
         """The common part of a saved shield state (``SafeWrapper.state_dict``'s fields)."""
-        assert self.counts is not None and self._fingerprint is not None
+        assert self.counts is not None and self.starts is not None
+        assert self._fingerprint is not None
         return {"fingerprint": self._fingerprint, "counts": self.counts.state_dict(),
+                "starts": self.starts.state_dict(),
                 "rewards_seen": list(self.rewards_seen),
                 "reset_seeds": sorted(self.reset_seeds),
                 "monitor": None if self.monitor is None else self.monitor.state_dict()}
 
     def take(self, saved: CheckedState) -> None:
         """Take the common part of a checked state."""
-        self.counts, self.rewards_seen = saved.counts, saved.rewards_seen
+        self.counts, self.starts = saved.counts, saved.starts
+        self.rewards_seen = saved.rewards_seen
+        self._start_set = None
         self.reset_seeds.clear()
         self.reset_seeds.update(saved.reset_seeds)
         self.changed()

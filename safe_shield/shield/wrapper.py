@@ -27,6 +27,7 @@ from ..factored import TransitionFactors, factored_boxes, intersect
 from ..lp.status import SolverStatus
 from ..monitor import MismatchMonitor
 from ..policy import as_time_dependent, sample
+from ..starts import START_SHARE, StartCounts, StartSet, learned_start_states
 from .boundary import TerminalFlags, checked_distribution, checked_initial, checked_step
 from .coupling import couple
 from .decision import EpisodeMode, EpisodePlan, decide
@@ -56,8 +57,11 @@ class SafeWrapper(gym.Wrapper):
         provider: the learner (a :class:`PolicyProvider` subclass), or None to always run π_A.
         horizon: the episode length H when the env has no TimeLimit; the wrapper then
             truncates episodes after H steps itself.
-        initial: the ground start distribution if known; by default the start is treated as
-            adversarial among the ground states of each abstract state (weights μ̄).
+        initial: the ground start distribution if known. By default only μ̄ is known and the
+            start within each abstract state is learned: certified over a confidence set of
+            the within-block start distribution built from the starts seen so far, which
+            spends a share :data:`~safe_shield.starts.START_SHARE` of ``confidence.delta``
+            (``docs/design.md §3.5``).
         confidence: how Ξ is built (preset, δ, planned episodes); its ``reward_range`` (for
             the optimistic rewards of ``fallback="optimistic"``) defaults to the range of the
             rewards observed so far, its ``cost_range`` to (0, max C̄).
@@ -177,6 +181,11 @@ class SafeWrapper(gym.Wrapper):
         high = None if confidence.cost_range is None else max(confidence.cost_range[1],
                                                                float(model.costs.max()))
 
+        #: Whether the start within a block is learned (no ``initial``, the recursion, and a
+        #: start block of two ground states or more; §3.5).
+        self.learns_starts = bool(self.initial is None
+                                  and learned_start_states(model.phi, model.initial).any())
+
         def make_monitor() -> MismatchMonitor | None:
             if isinstance(monitor, MismatchMonitor) or monitor is None:
                 return monitor
@@ -196,10 +205,12 @@ class SafeWrapper(gym.Wrapper):
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
         self._seeds = ResetSeeds(share.reset_seeds)
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
+        self._planned_starts: StartSet | None = None  # the start set of this episode's plan
         self.provider = provider
         # Last, so that a copy whose construction fails never joins the share.
         share.join(self, fingerprint=self.fingerprint(), counts=TransitionCounts(*sizes),
-                   monitor_argument=monitor, make_monitor=make_monitor)
+                   starts=StartCounts(model.n_states), monitor_argument=monitor,
+                   make_monitor=make_monitor)
 
     @property
     def shared_statistics(self) -> SharedStatistics:
@@ -212,6 +223,13 @@ class SafeWrapper(gym.Wrapper):
         counts = self._store.counts
         assert counts is not None  # the first copy to join brings them
         return counts
+
+    @property
+    def starts(self) -> StartCounts:
+        """The fresh start states seen (every sharing copy's)."""
+        starts = self._store.starts
+        assert starts is not None  # the first copy to join brings them
+        return starts
 
     @property
     def monitor(self) -> MismatchMonitor | None:
@@ -240,6 +258,8 @@ class SafeWrapper(gym.Wrapper):
     def _build_confidence_set(self) -> ConfidenceSet:
         low, high = self._store.rewards_seen
         config = self.confidence
+        if self.learns_starts:  # the start set spends its share of δ (§3.5)
+            config = config.replace(delta=config.delta * (1.0 - START_SHARE))
         if self.factors is not None:  # δ/2 for the pairs' boxes, δ/2 for the factors'
             config = config.replace(delta=config.delta / 2)
         # The only place the shield builds Ξ: the rows of the model's terminal states are
@@ -254,10 +274,23 @@ class SafeWrapper(gym.Wrapper):
                                                config.delta))
         return xi
 
+    def start_set(self) -> StartSet | None:
+        """The confidence set of the within-block start distribution (None when the start is
+        stated or not learned; §3.5): during an episode the one its plan was made with, from
+        the fresh starts seen before it; between episodes the one the next plan would use."""
+        if not self.learns_starts:
+            return None
+        if not self._done:
+            return self._planned_starts
+        return self._store.start_set(lambda: self.starts.start_set(
+            self.model.phi, self.model.initial, self.confidence.delta * START_SHARE))
+
     def certify(self, policy: np.ndarray) -> Certificate:
-        """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5)."""
+        """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5) and its
+        start set."""
         return worst_case_cost(policy, self.confidence_set(), self.model, self.method,
-                               initial=self.initial, tighten=self.tighten)
+                               initial=self.initial, tighten=self.tighten,
+                               starts=self.start_set())
 
     def _plan_episode(self) -> EpisodePlan:
         # π_T and π_α test against the transitions the shield observed, never their own; the
@@ -304,7 +337,8 @@ class SafeWrapper(gym.Wrapper):
             self._abstract_trust = (plan.policy.copy(), trust)
             return trust
         return ground_trust(plan.policy, self.confidence_set(), self.model,
-                            initial=self.initial, tighten=self.tighten, budget=budget)
+                            initial=self.initial, tighten=self.tighten, budget=budget,
+                            starts=self.start_set())
 
     # -- gymnasium API -----------------------------------------------------------------
 
@@ -342,6 +376,14 @@ class SafeWrapper(gym.Wrapper):
                           self.model.cost_bound, mixing=False, rng=self.rng)
             plan = replace(plan, trust=point_masses(plan.policy).astype(float),
                            caller_worst_case_cost=rescue[1])
+        self._planned_starts = self.start_set()
+        if not replaying:
+            # Counted only once the plan is made: the plan must not depend on its own start,
+            # since the guarantee is an expectation over that start. Counted in the order the
+            # starts are drawn, so that the counted starts are a stream of fresh draws also
+            # when copies share them (episodes of copies end in an order that depends on
+            # their starts).
+            self._store.count_start(state)
         report = EpisodeReport(plan, self.model.cost_bound, replayed=replaying,
                                guarantee_void=self._guarantee_void and rescue is None)
         self._report, self._state, self._t, self._done = report, state, 0, False
@@ -481,9 +523,9 @@ class SafeWrapper(gym.Wrapper):
                            fallback=self._fallback.configured, factors=self.factors)
 
     def state_dict(self) -> dict[str, Any]:
-        """Counts, statistics and the wrapper's RNG state (not the env's or the agent's),
-        with the :meth:`fingerprint` they are valid for: data only (dicts, lists, JSON
-        scalars and numpy arrays), as :meth:`save` writes it.
+        """Counts (of transitions and of starts), statistics and the wrapper's RNG state (not
+        the env's or the agent's), with the :meth:`fingerprint` they are valid for: data only
+        (dicts, lists, JSON scalars and numpy arrays), as :meth:`save` writes it.
 
         Only between episodes: the episode in progress (its plan, step and totals) is not part
         of the state, so saving during one raises a RuntimeError instead of silently dropping
