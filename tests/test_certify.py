@@ -122,10 +122,13 @@ def test_point_box_gives_the_exact_cost(inst):
     exact = _cost_on(inst, p, pi)
     assert exact == pytest.approx(
         exact_cost(p, inst.model.ground_costs, inst.cmdp.initial, pi), abs=1e-12)
+    # HiGHS meets its rows to its feasibility tolerance, 1e-7, on rows whose terms reach the
+    # cost scale H·max C̄; the recursion is exact up to rounding.
+    highs_tolerance = 1e-7 * max(1.0, inst.model.cost_scale)
     for method in ("recursion", "highs"):
         wc = worst_case_cost(pi, cs, inst.model, method, initial=inst.cmdp.initial)
-        assert wc.worst_case_cost == pytest.approx(exact, abs=1e-9 if method == "recursion"
-                                                   else 1e-7)
+        assert wc.worst_case_cost == pytest.approx(
+            exact, abs=1e-9 if method == "recursion" else highs_tolerance)
 
 
 @PROPERTY
