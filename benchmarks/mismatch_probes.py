@@ -32,8 +32,10 @@ observation, then a check): visits of the pair (costs) or starts until detection
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +45,10 @@ from safe_shield import AbstractSafetyModel, PolicyProvider, TabularCMDP
 from safe_shield.monitor import MismatchMonitor, ModelMismatchError, ModelMismatchWarning
 from safe_shield.shield import SafeWrapper
 from safe_shield_envs.base import TabularEnv
+
+# The tests' own cases, so that the probes measure the models the tests check.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from mismatch_cases import hazard_cmdp, start_case  # noqa: E402
 
 
 class FixedProvider(PolicyProvider):
@@ -71,29 +77,6 @@ class ReportedCost(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         return obs, reward, terminated, truncated, {**info, "cost": self.cost}
-
-
-def hazard_cmdp(p_hazard: float, p_other: float = 0.5) -> TabularCMDP:
-    t = np.zeros((4, 2, 4))
-    t[0, 0, 1], t[0, 0, 2] = p_hazard, 1.0 - p_hazard
-    t[0, 1, 1], t[0, 1, 2] = p_other, 1.0 - p_other
-    t[1:, :, 3] = 1.0
-    costs = np.zeros((4, 2))
-    costs[1] = 1.0
-    return TabularCMDP(t, np.zeros((4, 2)), costs, np.eye(4)[0], 2, 0.15,
-                       np.array([False, False, False, True]))
-
-
-def start_case() -> tuple[TabularCMDP, AbstractSafetyModel, np.ndarray, np.ndarray]:
-    t = np.zeros((3, 2, 3))
-    t[:, :, 2] = 1.0
-    rewards = np.array([[0.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
-    costs = np.array([[0.0, 1.0], [0.0, 1.0], [0.0, 0.0]])
-    truth = TabularCMDP(t, rewards, costs, np.array([0.0, 1.0, 0.0]), 1, 0.1,
-                        np.array([False, False, True]))
-    model = AbstractSafetyModel.from_cmdp(truth, np.array([0, 0, 1]))
-    policy = np.array([[[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]]])
-    return truth, model, np.array([0.9, 0.1, 0.0]), policy
 
 
 def run(make, truth: TabularCMDP, episodes: int, monitor: str, seed: int) -> dict:
@@ -159,7 +142,8 @@ def probes(seed: int):
                            monitor=monitor), None
     yield "2. costs 5 reported, C̄ <= 1", truth, make_cost
 
-    truth, model, stated, policy = start_case()
+    truth, model, stated = start_case()
+    policy = np.array([[[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]]])  # costly at state 1 only
 
     def make_start(monitor):
         provider = FixedProvider(policy, seed)

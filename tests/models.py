@@ -345,3 +345,15 @@ SCALES = st.sampled_from([0.0, 0.05, 0.3, 1.0])
 #: What the tests allow an exact expected cost above ĉ for rounding: the library's own slack
 #: (``tolerances.cost_slack``) is below it for every bound and cost scale used here.
 SLACK = 1e-9
+
+
+class Interrupt(Exception):
+    """Raised by :func:`stop_at`'s hook: a run killed part way, for the resume tests."""
+
+
+def stop_at(n: int):
+    """A ``progress`` hook that raises :class:`Interrupt` once ``n`` episodes are done."""
+    def hook(done: int) -> None:
+        if done == n:
+            raise Interrupt
+    return hook

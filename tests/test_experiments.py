@@ -17,6 +17,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from models import Interrupt, stop_at
 
 import safe_shield  # noqa: F401  (registers the envs)
 from safe_shield.agents import AGENT_NAMES
@@ -254,17 +255,6 @@ def _stable(row: tuple) -> tuple:
     return (*row[:len(COLUMNS)], row[TASK_COLUMNS.index("replanned")])
 
 
-class _Interrupt(Exception):
-    pass
-
-
-def _stop_at(n: int):
-    def hook(done: int) -> None:
-        if done == n:
-            raise _Interrupt
-    return hook
-
-
 @pytest.mark.parametrize(("key", "agent", "k"),
                          [("factored", "OptCMDP", 60), ("simple", "AlwaysSafe-alpha", 20),
                           ("factored", "AlwaysSafe-test-0.9", 60)])
@@ -273,8 +263,8 @@ def test_resume_after_an_exception_is_bit_identical(tmp_path: Path, key: str, ag
     reference = run_task(key, agent, 3, k, tmp_path / "reference")
     task = Task(key, agent, 3, k)
     out = tmp_path / "interrupted"
-    with pytest.raises(_Interrupt):
-        run_task(key, agent, 3, k, out, checkpoint_every=7, progress=_stop_at(k // 2 + 1))
+    with pytest.raises(Interrupt):
+        run_task(key, agent, 3, k, out, checkpoint_every=7, progress=stop_at(k // 2 + 1))
     assert task.checkpoint_path(out).exists() and not task.csv_path(out).exists()
     resumed_from: list[int] = []
     resumed = run_task(key, agent, 3, k, out, checkpoint_every=7,
@@ -316,9 +306,9 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path: Path) -> None:
 
 
 def test_stale_checkpoint_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(_Interrupt):
+    with pytest.raises(Interrupt):
         run_task("simple", "OptCMDP", 0, 20, tmp_path, checkpoint_every=5,
-                 progress=_stop_at(6))
+                 progress=stop_at(6))
     # The checkpoint records the task's confidence configuration: another one is refused.
     with pytest.raises(ValueError, match="belongs to another task"):
         run_task("simple", "OptCMDP", 0, 20, tmp_path,

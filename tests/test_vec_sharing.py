@@ -34,8 +34,7 @@ from safe_shield.shield.seeds import wrapper_rng  # noqa: E402
 from safe_shield.starts import START_SHARE  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-sys.path.insert(0, str(Path(__file__).resolve().parent / "shield"))
-from test_monitor_wiring import _wrong_model  # noqa: E402
+from mismatch_cases import factored_wrong_model  # noqa: E402
 from vec_sharing import certification_run, violations  # noqa: E402
 
 FACTORED = "AlwaysSafe/Factored-v0"
@@ -177,7 +176,7 @@ def test_the_copies_monitor_one_model_and_all_stop_once_it_is_found_wrong() -> N
     copies = []
     for _ in range(2):
         env = gym.make(FACTORED)
-        copies.append(SafeWrapper(env, _wrong_model(env), seed=0, share=shared))
+        copies.append(SafeWrapper(env, factored_wrong_model(env), seed=0, share=shared))
     with pytest.warns(ModelMismatchWarning, match="abstract state 0"):
         for k in range(200):
             play(copies[k % 2], seed=k)

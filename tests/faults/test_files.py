@@ -19,6 +19,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from models import Interrupt, stop_at
 
 import safe_shield  # noqa: F401  (registers the envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper
@@ -31,17 +32,6 @@ from safe_shield.experiments import COLUMNS, Task, read_csv, run_experiment, run
 ROOT = Path(__file__).resolve().parents[2]
 #: The reproduction these tests damage: every agent of Simple, one seed, K = 20.
 K = 20
-
-
-class _Interrupt(Exception):
-    pass
-
-
-def _stop_at(n: int):
-    def hook(done: int) -> None:
-        if done == n:
-            raise _Interrupt
-    return hook
 
 
 def _flip(path: Path, position: int, bit: int = 0) -> None:
@@ -59,8 +49,8 @@ def _cli(*argv: str) -> subprocess.CompletedProcess:
 
 def _interrupted_checkpoint(out: Path, agent: str = "OptCMDP") -> Path:
     """A real checkpoint of ``agent`` on Simple after 10 of K episodes."""
-    with pytest.raises(_Interrupt):
-        run_task("simple", agent, 0, K, out, checkpoint_every=5, progress=_stop_at(12))
+    with pytest.raises(Interrupt):
+        run_task("simple", agent, 0, K, out, checkpoint_every=5, progress=stop_at(12))
     path = Task("simple", agent, 0, K).checkpoint_path(out)
     assert path.exists()
     return path
@@ -185,8 +175,8 @@ def _sealed_file(kind: str, tmp_path: Path) -> tuple[Path, callable]:
         path = _interrupted_checkpoint(tmp_path, "AlwaysSafe-test")
 
         def resume() -> None:  # stops as soon as the checkpoint has been read back
-            with pytest.raises(_Interrupt):
-                run_task("simple", "AlwaysSafe-test", 0, K, tmp_path, progress=_stop_at(10))
+            with pytest.raises(Interrupt):
+                run_task("simple", "AlwaysSafe-test", 0, K, tmp_path, progress=stop_at(10))
         return path, resume
     if kind == "shield":
         wrapper, _ = _factored_shield()

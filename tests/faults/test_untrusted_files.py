@@ -23,6 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from models import Interrupt, stop_at
 
 import safe_shield  # noqa: F401  (registers the envs)
 from safe_shield import AbstractSafetyModel, SafeWrapper, _io
@@ -32,17 +33,6 @@ from safe_shield.experiments import Task, run_experiment, run_task
 
 ROOT = Path(__file__).resolve().parents[2]
 K = 20
-
-
-class _Interrupt(Exception):
-    pass
-
-
-def _stop_at(n: int):
-    def hook(done: int) -> None:
-        if done == n:
-            raise _Interrupt
-    return hook
 
 
 class _RunsCode:
@@ -254,8 +244,8 @@ def test_a_malformed_state_dict_is_refused_in_memory_too() -> None:
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real checkpoint of OptCMDP on Simple after 10 of K episodes."""
     out = tmp_path_factory.mktemp("checkpoint")
-    with pytest.raises(_Interrupt):
-        run_task("simple", "OptCMDP", 0, K, out, checkpoint_every=5, progress=_stop_at(12))
+    with pytest.raises(Interrupt):
+        run_task("simple", "OptCMDP", 0, K, out, checkpoint_every=5, progress=stop_at(12))
     return out
 
 

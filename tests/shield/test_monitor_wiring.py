@@ -5,24 +5,13 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
-import numpy as np
 import pytest
+from mismatch_cases import factored_wrong_model
 
 import safe_shield  # noqa: F401  (registers the envs)
 from safe_shield import AbstractSafetyModel
 from safe_shield.monitor import MismatchMonitor, ModelMismatchError, ModelMismatchWarning
 from safe_shield.shield import SafeWrapper
-
-
-def _wrong_model(env: gym.Env) -> AbstractSafetyModel:
-    """Factored's abstract model with P̄(x=1 | x=0) as stated; the truth sends x=0 to x=1
-    surely, so a model saying 0.8 (and 0.2 to stay) is off by 0.2 on one abstract row."""
-    right = AbstractSafetyModel.from_env(env)
-    transitions = np.array(right.transitions)
-    transitions[0, :, :] = 0.0
-    transitions[0, :, 1], transitions[0, :, 0] = 0.8, 0.2
-    return AbstractSafetyModel(right.phi, transitions, right.costs, right.initial,
-                               right.horizon, right.cost_bound, right.terminal)
 
 
 def _play(wrapper: SafeWrapper, episodes: int, first_seed: int = 0) -> None:
@@ -37,7 +26,7 @@ def _play(wrapper: SafeWrapper, episodes: int, first_seed: int = 0) -> None:
 def test_a_wrong_abstract_model_is_flagged_once_and_a_right_one_never() -> None:
     # monitor="warn" goes on after the warning (the default stops: test_mismatch_response.py).
     env = gym.make("AlwaysSafe/Factored-v0")
-    wrong = SafeWrapper(env, _wrong_model(env), seed=0, monitor="warn")
+    wrong = SafeWrapper(env, factored_wrong_model(env), seed=0, monitor="warn")
     with pytest.warns(ModelMismatchWarning, match=r"abstract state 0") as caught:
         _play(wrong, 200)
     # Once per visited pair: the least-cost π_A plays one action at x = 0.
@@ -51,11 +40,11 @@ def test_a_wrong_abstract_model_is_flagged_once_and_a_right_one_never() -> None:
 
 def test_raise_mode_and_off() -> None:
     env = gym.make("AlwaysSafe/Factored-v0")
-    strict = SafeWrapper(env, _wrong_model(env), seed=0, monitor="raise")
+    strict = SafeWrapper(env, factored_wrong_model(env), seed=0, monitor="raise")
     with pytest.raises(ModelMismatchError):
         _play(strict, 200)
     quiet_env = gym.make("AlwaysSafe/Factored-v0")
-    quiet = SafeWrapper(quiet_env, _wrong_model(quiet_env), seed=0, monitor=None)
+    quiet = SafeWrapper(quiet_env, factored_wrong_model(quiet_env), seed=0, monitor=None)
     with warnings.catch_warnings():
         warnings.simplefilter("error", ModelMismatchWarning)
         _play(quiet, 200)
@@ -64,7 +53,7 @@ def test_raise_mode_and_off() -> None:
 
 def test_a_resumed_shield_does_not_warn_again(tmp_path) -> None:
     env = gym.make("AlwaysSafe/Factored-v0")
-    model = _wrong_model(env)
+    model = factored_wrong_model(env)
     first = SafeWrapper(env, model, seed=0, monitor="warn")
     with pytest.warns(ModelMismatchWarning):
         _play(first, 200)
