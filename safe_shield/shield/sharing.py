@@ -148,6 +148,11 @@ class SharedStatistics:
             self._start_set = build()
         return self._start_set
 
+    @property
+    def built_start_set(self) -> StartSet | None:
+        """The start set if it is built for the starts counted so far, else None."""
+        return self._start_set
+
     def count_start(self, state: int) -> None:
         """Count the fresh start ``state`` of an episode whose plan is made."""
         assert self.starts is not None

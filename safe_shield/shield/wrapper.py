@@ -205,7 +205,9 @@ class SafeWrapper(gym.Wrapper):
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
         self._seeds = ResetSeeds(share.reset_seeds)
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
-        self._planned_starts: StartSet | None = None  # the start set of this episode's plan
+        # The start set of this episode's plan, and the start counts it is built from.
+        self._planned_starts: StartSet | None = None
+        self._planned_start_counts = np.zeros(model.n_states, dtype=np.int64)
         self.provider = provider
         # Last, so that a copy whose construction fails never joins the share.
         share.join(self, fingerprint=self.fingerprint(), counts=TransitionCounts(*sizes),
@@ -280,10 +282,16 @@ class SafeWrapper(gym.Wrapper):
         the fresh starts seen before it; between episodes the one the next plan would use."""
         if not self.learns_starts:
             return None
-        if not self._done:
-            return self._planned_starts
-        return self._store.start_set(lambda: self.starts.start_set(
-            self.model.phi, self.model.initial, self.confidence.delta * START_SHARE))
+        if self._done:
+            return self._store.start_set(lambda: self._build_start_set(self.starts))
+        if self._planned_starts is None:  # built on demand: the plan may not have needed it
+            self._planned_starts = self._build_start_set(
+                StartCounts(self.model.n_states, self._planned_start_counts))
+        return self._planned_starts
+
+    def _build_start_set(self, starts: StartCounts) -> StartSet:
+        return starts.start_set(self.model.phi, self.model.initial,
+                                self.confidence.delta * START_SHARE)
 
     def certify(self, policy: np.ndarray) -> Certificate:
         """The worst-case expected cost of ``policy`` over the wrapper's Ξ (LP5) and its
@@ -376,7 +384,9 @@ class SafeWrapper(gym.Wrapper):
                           self.model.cost_bound, mixing=False, rng=self.rng)
             plan = replace(plan, trust=point_masses(plan.policy).astype(float),
                            caller_worst_case_cost=rescue[1])
-        self._planned_starts = self.start_set()
+        # What the plan saw, kept without building the set (most plans of π_A never need it).
+        self._planned_starts = self._store.built_start_set
+        self._planned_start_counts = self.starts.counts.copy()
         if not replaying:
             # Counted only once the plan is made: the plan must not depend on its own start,
             # since the guarantee is an expectation over that start. Counted in the order the
