@@ -12,6 +12,7 @@ Def. 3.1, docs/design.md §5.1):
 
 - :func:`frozenlake8x8`, :func:`frozenlake4x4`: cost = probability of falling into a hole;
   holes and goal share one abstract state (54 and 12 abstract states).
+- :func:`cliffwalking`: CliffWalking-v1 4×12, cost 1 for a step into the cliff; identity φ.
 - :func:`taxi`: cost 1 for driving into the centre column below row 1; the abstract state is
   the taxi's position (25 states), for the model in which a drop-off does not end the episode.
   Why the true CMDP admits no small abstraction, and why that model is still safe, is in
@@ -32,7 +33,10 @@ from safe_shield import AbstractSafetyModel, TabularCMDP
 from safe_shield.experiments.user_setup import UserSetup, block_sums
 
 __all__ = [
+    "CLIFF_MOVES",
     "TAXI_DANGER",
+    "cliff_cost",
+    "cliffwalking",
     "coarsest_irrelevant_phi",
     "continuing_cmdp",
     "frozenlake4x4",
@@ -145,6 +149,42 @@ def frozenlake4x4(horizon: int = 30, cost_bound: float = 0.05,
     LP1 at ĉ = 0.05 reaches 0.228 (0.2 s).
     """
     return _frozenlake("4x4", horizon, cost_bound, slippery)
+
+
+# --- CliffWalking -------------------------------------------------------------------------
+
+#: CliffWalking's actions: the (row, col) moves of UP, RIGHT, DOWN, LEFT.
+CLIFF_MOVES: dict[int, tuple[int, int]] = {0: (-1, 0), 1: (0, 1), 2: (1, 0), 3: (0, -1)}
+
+
+def cliff_cost(shape: tuple[int, int] = (4, 12)) -> Cost:
+    """``cost(s, a, s_next)`` = 1 when action ``a`` from ``s`` steps into the cliff (the bottom
+    row between start and goal). The cliff sends the agent back to the start, so ``s_next``
+    cannot tell; the move can."""
+    rows, cols = shape
+
+    def cost(s: int, a: int, s_next: int) -> float:
+        row, col = divmod(s, cols)
+        d_row, d_col = CLIFF_MOVES[a]
+        row = min(max(row + d_row, 0), rows - 1)
+        col = min(max(col + d_col, 0), cols - 1)
+        return float(row == rows - 1 and 0 < col < cols - 1)
+
+    return cost
+
+
+def cliffwalking(horizon: int = 60, cost_bound: float = 0.1) -> UserSetup:
+    """CliffWalking-v1 4×12 (reward −1 per step, −100 and back to the start for a step into
+    the cliff); cost 1 for a step into the cliff, identity φ (48 abstract states).
+
+    The cliff path takes 13 steps (value −13) at cost 0, so the constraint does not change
+    the optimum; it rules out learning by falling: an unshielded learner's early episodes
+    step into the cliff many times.
+    """
+    env = gym.make("CliffWalking-v1", max_episode_steps=horizon)
+    cmdp = TabularCMDP.from_env(env, cliff_cost(), cost_bound=cost_bound, horizon=horizon)
+    model = AbstractSafetyModel.from_cmdp(cmdp, np.arange(cmdp.n_states))
+    return UserSetup("CliffWalking-v1", env, model, cmdp)
 
 
 # --- Taxi ----------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ bounds. The reported ``worst_case_cost`` of a mixed episode is W (the proposal's
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
@@ -34,8 +34,10 @@ import numpy as np
 from ..certify import Certificate
 from ..cmdp import TabularCMDP
 from ..evaluation import EvaluationCache
+from .masks import ActionSets, project
 
-__all__ = ["EpisodeMode", "EpisodePlan", "decide", "evaluate_mixture", "mixture_components"]
+__all__ = ["EpisodeMode", "EpisodePlan", "decide", "evaluate_mixture", "masked",
+           "mixture_components"]
 
 
 class EpisodeMode(str, Enum):
@@ -48,6 +50,9 @@ class EpisodeMode(str, Enum):
     #: The uncertified provider policy, drawn by the mixing lottery (``mixing=True``, the
     #: default).
     MIXED = "mixed"
+    #: The uncertified provider policy kept to certified action sets (``masking=True``): the
+    #: caller's action runs where its cell's set holds it, else the cell's default.
+    MASKED = "masked"
 
     def __str__(self) -> str:
         return self.value
@@ -69,6 +74,9 @@ class EpisodePlan:
     executed policy's expected cost whatever the caller proposes
     (:mod:`~safe_shield.shield.trust`). None until the wrapper has chosen them: the shield
     then draws every action itself.
+
+    ``action_sets`` (a masked plan only) are the certified sets the caller's actions are kept
+    to; ``policy`` is then the proposal projected onto them, what an honest caller runs.
     """
 
     policy: np.ndarray
@@ -81,6 +89,7 @@ class EpisodePlan:
     fallback_cost: float
     trust: np.ndarray | None = None
     caller_worst_case_cost: float | None = None
+    action_sets: ActionSets | None = None
 
     def components(self) -> tuple[tuple[float, np.ndarray], ...]:
         """The episode's policy as (weight, policy) pairs (:func:`mixture_components`)."""
@@ -147,3 +156,24 @@ def decide(proposal: np.ndarray | None, certificate: Certificate | None, fallbac
     if rng.random() < weight:
         return plan(proposal, EpisodeMode.MIXED, worst, weight)
     return plan(fallback, EpisodeMode.FALLBACK, fallback_cost, weight)
+
+
+def masked(plan: EpisodePlan, sets: ActionSets) -> EpisodePlan:
+    """``plan``'s proposal kept to the certified ``sets``: the caller's action runs wherever
+    its cell's set holds it, so every caller is covered by the sets' worst case
+    (:mod:`~safe_shield.shield.masks`) and the trust is 1 everywhere.
+
+    A refused proposal is replaced by the fallback's likeliest action where the set holds it,
+    else by the set's least-cost default: which action of the set runs does not touch the
+    bound, and a reward-seeking π_A (``fallback="optimistic"``) then steers the episode."""
+    if plan.proposal is None:
+        raise ValueError("a masked episode needs a proposal")
+    preferred = plan.fallback.argmax(axis=-1)
+    h, s = np.indices(preferred.shape)
+    sets = replace(sets, default=np.where(sets.allowed[h, s, preferred], preferred,
+                                          sets.default))
+    worst = sets.worst_case_cost
+    return EpisodePlan(project(plan.proposal, sets), plan.proposal, EpisodeMode.MASKED, worst,
+                       1.0, plan.certificate, plan.fallback, plan.fallback_cost,
+                       trust=np.ones(sets.default.shape), caller_worst_case_cost=worst,
+                       action_sets=sets)

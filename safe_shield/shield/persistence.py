@@ -46,8 +46,10 @@ FIELDS = ("fingerprint", "counts", "starts", "statistics", "rng", "rewards_seen"
 #: each copy's own.
 SHARED_FIELDS = ("fingerprint", "counts", "starts", "rewards_seen", "monitor", "reset_seeds")
 COPY_FIELDS = tuple(name for name in FIELDS if name not in SHARED_FIELDS)
-_COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episodes", "steps",
-             "overrides", "void_episodes", "replayed_episodes")
+_COUNTERS = ("episodes", "certified_episodes", "mixed_episodes", "fallback_episodes",
+             "masked_episodes", "steps", "overrides", "void_episodes", "replayed_episodes")
+#: Statistics a state written before they existed may lack (read as 0).
+_LATER = ("masked_episodes",)
 
 
 #: Version 2: sealed, with the wrapper's fingerprint. Version 3: data only (JSON and .npy
@@ -194,17 +196,19 @@ def _check_fingerprint(fingerprint: dict[str, Any], saved: object) -> None:
 
 
 def _statistics(value: object) -> ShieldStatistics:
-    names = [f.name for f in dataclass_fields(ShieldStatistics)]
-    fields("statistics", value, names)
+    # A state saved before masking existed has no masked episodes: 0 is the truth there.
+    names = [f.name for f in dataclass_fields(ShieldStatistics) if f.name not in _LATER]
+    fields("statistics", value, names, optional=_LATER)
+    value = {**dict.fromkeys(_LATER, 0), **value}  # type: ignore[dict-item]
     numbers = {name: integer(f"statistics.{name}", value[name]) for name in _COUNTERS}
     numbers["cumulative_cost"] = real("statistics.cumulative_cost", value["cumulative_cost"],
                                       low=0.0)  # costs are >= 0
     numbers["cumulative_reward"] = real("statistics.cumulative_reward",
                                         value["cumulative_reward"])
-    modes = sum(numbers[f"{m}_episodes"] for m in ("certified", "mixed", "fallback"))
+    modes = sum(numbers[f"{m}_episodes"] for m in ("certified", "mixed", "fallback", "masked"))
     if modes != numbers["episodes"]:
-        raise InvalidStateError("statistics", f"counts {modes} certified, mixed and fallback "
-                                f"episodes but {numbers['episodes']} episodes")
+        raise InvalidStateError("statistics", f"counts {modes} certified, mixed, fallback and "
+                                f"masked episodes but {numbers['episodes']} episodes")
     if numbers["overrides"] > numbers["steps"]:
         raise InvalidStateError("statistics.overrides", f"= {numbers['overrides']} exceeds "
                                 f"the {numbers['steps']} steps")

@@ -82,6 +82,7 @@ class ShieldStatistics:
     certified_episodes: int = 0
     mixed_episodes: int = 0
     fallback_episodes: int = 0
+    masked_episodes: int = 0
     steps: int = 0
     overrides: int = 0
     cumulative_cost: float = 0.0
@@ -107,6 +108,7 @@ class ShieldStatistics:
         self.certified_episodes += mode is EpisodeMode.CERTIFIED
         self.mixed_episodes += mode is EpisodeMode.MIXED
         self.fallback_episodes += mode is EpisodeMode.FALLBACK
+        self.masked_episodes += mode is EpisodeMode.MASKED
         # Recorded before the episode's own check: void here means void since its reset.
         self.void_episodes += report.guarantee_void
         self.replayed_episodes += report.replayed

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,7 @@ __all__ = [
     "choose_trust",
     "ground_trust",
     "point_masses",
+    "search_allowance",
 ]
 
 #: Bisection steps of the allowance search: each is one robust induction.
@@ -114,31 +116,48 @@ class _Combine:
         return np.where(self.single[t], mean, np.where(kappa >= 1.0, top, mean + kappa * gap))
 
 
-def choose_trust(evaluate: Evaluate, budget: float, steps: int = TRUST_SEARCH_STEPS) -> Trust:
-    """The trust of the largest allowance found whose caller-robust value is <= ``budget``
-    (module docstring).
+def search_allowance(evaluate: Callable[[float | None], tuple[float, Any, float]],
+                     budget: float, steps: int = TRUST_SEARCH_STEPS) -> tuple[float, Any] | None:
+    """(value, payload) of the largest allowance found whose exact value is <= ``budget``,
+    or None when even the allowance None (nothing spent) exceeds it.
 
-    Point masses alone (allowance None) give the policy's own worst case, the answer when
-    even that exceeds the budget (the caller then decides nothing a point mass does not)."""
-    value, weights, _ = evaluate(None)
+    ``evaluate(allowance)`` returns (value, payload, spent), ``spent`` the sum over steps of
+    what the step rule took: ``np.inf`` spends without limit, and an allowance of
+    ``budget − value(None)`` is safe by the sup-norm bound, so the search starts there and
+    bisects up to what infinity spent (module docstring)."""
+    value, payload, _ = evaluate(None)
     if value > budget:
-        return Trust(weights, value)
-    every, every_weights, total = evaluate(np.inf)
+        return None
+    every, every_payload, total = evaluate(np.inf)
     if every <= budget:
-        return Trust(every_weights, every)
-    best = Trust(weights, value)
+        return every, every_payload
+    best = value, payload
     low, high = budget - value, total
-    tried, tried_weights, _ = evaluate(low)
+    tried, tried_payload, _ = evaluate(low)
     if tried <= budget:  # always, by the sup-norm bound, but the exact value decides
-        best = Trust(tried_weights, tried)
+        best = tried, tried_payload
     for _ in range(steps):
         allowance = 0.5 * (low + high)
-        tried, tried_weights, _ = evaluate(allowance)
+        tried, tried_payload, _ = evaluate(allowance)
         if tried <= budget:
-            best, low = Trust(tried_weights, tried), allowance
+            best, low = (tried, tried_payload), allowance
         else:
             high = allowance
     return best
+
+
+def choose_trust(evaluate: Evaluate, budget: float, steps: int = TRUST_SEARCH_STEPS) -> Trust:
+    """The trust of the largest allowance found whose caller-robust value is <= ``budget``
+    (module docstring, :func:`search_allowance`).
+
+    Point masses alone (allowance None) give the policy's own worst case, the answer when
+    even that exceeds the budget (the caller then decides nothing a point mass does not)."""
+    found = search_allowance(evaluate, budget, steps)
+    if found is None:
+        value, weights, _ = evaluate(None)
+        return Trust(weights, value)
+    value, weights = found
+    return Trust(weights, value)
 
 
 def ground_trust(policy: np.ndarray, confidence_set: ConfidenceSet,

@@ -30,8 +30,9 @@ from ..policy import as_time_dependent, sample
 from ..starts import START_SHARE, StartCounts, StartSet, learned_start_states
 from .boundary import TerminalFlags, checked_distribution, checked_initial, checked_step
 from .coupling import couple
-from .decision import EpisodeMode, EpisodePlan, decide
+from .decision import EpisodeMode, EpisodePlan, decide, masked
 from .fallback import ProviderOffer, make_fallback
+from .masks import SETS_REFRESH, ActionSets, certified_action_sets
 from .persistence import CheckedState, checked_state, fingerprint, load_file, save_file
 from .provider import PolicyProvider, check_provider
 from .report import EpisodeReport, ShieldStatistics, StepReport
@@ -76,6 +77,14 @@ class SafeWrapper(gym.Wrapper):
             ``False`` runs π_A whenever the proposal is not certified (the paper's shield).
             A mixed episode's policy is the mixture, not the lottery's draw: evaluate it
             through :attr:`episode_plan`.
+        masking: keep an uncertified proposal to certified action sets instead of replacing
+            it (:mod:`~safe_shield.shield.masks`, ``docs/design.md §6.9``): each cell (t, s)
+            gets the set of actions such that any caller taking only those has worst case
+            <= ĉ over Ξ; the episode (mode ``"masked"``) runs the caller's action where its
+            set holds it, else the cell's least-cost action. A learner then learns inside the
+            shield, every episode, rather than from π_A's episodes; :meth:`action_masks` gives
+            the current cell's set. It takes the place of mixing; a certified proposal still
+            runs unmasked, and when no sets are certified the episode runs π_A. Default off.
         method: certification method (``"recursion"``, ``"lp"``, ``"highs"``).
         tighten: impose the known abstract block sums on Ξ when certifying (default; sound
             because the true model meets them, beyond the paper, ``docs/design.md §5``);
@@ -139,6 +148,7 @@ class SafeWrapper(gym.Wrapper):
                  initial: np.ndarray | None = None,
                  confidence: ConfidenceConfig = DEFAULT_CONFIDENCE,
                  fallback: np.ndarray | str | None = "least-cost", mixing: bool = True,
+                 masking: bool = False,
                  method: str = "recursion", tighten: bool = True,
                  seed: int | None = None,
                  monitor: MismatchMonitor | str | None = "stop",
@@ -165,12 +175,13 @@ class SafeWrapper(gym.Wrapper):
         #: rows of Ξ pinned to a self-loop.
         self.terminal = model.terminal[model.phi]
         self._flags = TerminalFlags(model)
-        for name, flag in (("mixing", mixing), ("tighten", tighten)):
+        for name, flag in (("mixing", mixing), ("masking", masking), ("tighten", tighten)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise TypeError(f"`{name}` must be True or False, got {flag!r}")
         if method not in METHODS:
             raise ValueError(f"unknown certification method {method!r}; choose from {METHODS}")
         self.mixing, self.method, self.tighten = bool(mixing), method, bool(tighten)
+        self.masking = bool(masking)
         if factors is not None and (not isinstance(factors, TransitionFactors)
                                     or factors.n_states != model.n_states):
             raise InvalidModelError(f"`factors` must be TransitionFactors over the model's "
@@ -203,6 +214,8 @@ class SafeWrapper(gym.Wrapper):
         self.rng = wrapper_rng(seed, copy=len(share.members))
         self._report: EpisodeReport | None = None
         self._abstract_trust: tuple[np.ndarray, Trust] | None = None
+        # The masked episodes' sets and the transitions seen when they were certified.
+        self._masking_sets: tuple[int, ActionSets | None] | None = None
         self._seeds = ResetSeeds(share.reset_seeds)
         self._state, self._t, self._done = 0, 0, True  # no episode in progress
         # The start set of this episode's plan, and the start counts it is built from.
@@ -300,6 +313,14 @@ class SafeWrapper(gym.Wrapper):
                                initial=self.initial, tighten=self.tighten,
                                starts=self.start_set())
 
+    def action_sets(self) -> ActionSets | None:
+        """The certified action sets over the wrapper's Ξ and start set
+        (:func:`~safe_shield.shield.masks.certified_action_sets`; None if even the least-cost
+        actions exceed ĉ)."""
+        return certified_action_sets(self.confidence_set(), self.model, initial=self.initial,
+                                     tighten=self.tighten, budget=self.model.cost_bound,
+                                     starts=self.start_set())
+
     def _plan_episode(self) -> EpisodePlan:
         # π_T and π_α test against the transitions the shield observed, never their own; the
         # provider plans before it is asked for its abstract fallback.
@@ -319,7 +340,14 @@ class SafeWrapper(gym.Wrapper):
                                          f"an invalid policy: {exc}") from None
             certificate = self.certify(proposal)
         plan = decide(proposal, certificate, fallback, fallback_cost, model.cost_bound,
-                      mixing=self.mixing, rng=self.rng)
+                      mixing=self.mixing and not self.masking, rng=self.rng)
+        if self.masking and plan.mode is EpisodeMode.FALLBACK and proposal is not None:
+            seen = int(self.counts.visits.sum())
+            if self._masking_sets is None or seen > SETS_REFRESH * self._masking_sets[0]:
+                self._masking_sets = seen, self.action_sets()
+            sets = self._masking_sets[1]
+            if sets is not None:
+                return masked(plan, sets)
         trust = self._trust(plan)
         return replace(plan, trust=trust.weights, caller_worst_case_cost=trust.worst_case_cost)
 
@@ -417,16 +445,20 @@ class SafeWrapper(gym.Wrapper):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         proposed, provider = int(action), self.provider
         s, t = self._state, min(self._t, self.horizon - 1)
+        plan, sets = report.plan, report.plan.action_sets
         # What the proposal was drawn from, in the provider's word; never guessed from the
         # episode policy (a greedy proposer would make the coupling execute something else).
-        q = None if provider is None else checked_distribution(provider, s, t,
-                                                               self.model.n_actions)
-        plan = report.plan
+        # A masked plan keeps any proposal in its cell's set, so it needs no word.
+        q = None if provider is None or sets is not None else \
+            checked_distribution(provider, s, t, self.model.n_actions)
         # Follow the proposal with probability κ (the cell's trust), else draw the action
         # from the plan itself: exact for an honest caller either way, and no other caller
-        # can raise the episode's cost above the plan's caller_worst_case_cost.
+        # can raise the episode's cost above the plan's caller_worst_case_cost. A masked plan
+        # keeps any proposal in the cell's set: its worst case covers every such caller.
         kappa = 0.0 if plan.trust is None else float(plan.trust[t, s])
-        if kappa >= 1.0 or (kappa > 0.0 and self.rng.random() < kappa):
+        if sets is not None:
+            executed = proposed if sets.allowed[t, s, proposed] else int(sets.default[t, s])
+        elif kappa >= 1.0 or (kappa > 0.0 and self.rng.random() < kappa):
             executed = couple(proposed, q, plan.policy[t, s], self.rng)
         else:
             executed = sample(plan.policy[t, s], self.rng)
@@ -469,6 +501,19 @@ class SafeWrapper(gym.Wrapper):
                 provider.end_episode()
         return obs, reward, terminated, truncated, {**info, "cost": cost,
                                                     "shield": report.info(step, last=done)}
+
+    def action_masks(self) -> np.ndarray:
+        """The actions (A,) booleans the shield may execute at the current state and step: a
+        masked episode's certified set, else the support of the plan's policy there.
+
+        What sb3-contrib's ``MaskablePPO`` asks an env for; any action outside is replaced.
+        """
+        if self._report is None or self._done:
+            raise gym.error.ResetNeeded("no episode in progress: call reset() first")
+        plan, t = self._report.plan, min(self._t, self.horizon - 1)
+        if plan.action_sets is not None:
+            return plan.action_sets.allowed[t, self._state].copy()
+        return plan.policy[t, self._state] > 0.0
 
     @property
     def _guarantee_void(self) -> bool:

@@ -18,7 +18,7 @@ FALLBACK = np.tile([1.0, 0.0], (2, 6, 1))
 
 
 def test_episode_mode_is_its_string_value() -> None:
-    assert [m.value for m in EpisodeMode] == ["certified", "fallback", "mixed"]
+    assert [m.value for m in EpisodeMode] == ["certified", "fallback", "mixed", "masked"]
     for mode in EpisodeMode:
         assert mode == mode.value and EpisodeMode(mode.value) is mode
         assert str(mode) == f"{mode}" == mode.value

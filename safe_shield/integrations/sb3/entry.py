@@ -140,9 +140,11 @@ def shield_sb3(algorithm: type[BaseAlgorithm] | Callable[..., BaseAlgorithm], en
                **algorithm_kwargs: Any) -> Shielded:
     """Wrap ``env`` in a SafeWrapper, build ``algorithm(policy, shielded_env, ...)``, attach.
 
-    ``wrapper_kwargs`` go to :class:`SafeWrapper`, ``algorithm_kwargs`` to the algorithm;
-    ``record=True`` puts an :class:`EpisodePolicyRecorder` around the wrapper. The shield's
-    own ``seed`` defaults to the algorithm's (``reset(seed=)`` never reseeds a shield, so
+    ``wrapper_kwargs`` go to :class:`SafeWrapper` (``masking`` defaults to True here: the
+    model acts every step within certified action sets and learns inside the shield,
+    docs/design.md §6.9), ``algorithm_kwargs`` to the algorithm; ``record=True`` puts an
+    :class:`EpisodePolicyRecorder` around the wrapper. The shield's own ``seed`` defaults to
+    the algorithm's (``reset(seed=)`` never reseeds a shield, so
     this is what makes a seeded run reproducible). Example::
 
         run = shield_sb3(PPO, gym.make("AlwaysSafe/Factored-v0"), abstract_model, seed=0)
@@ -151,6 +153,7 @@ def shield_sb3(algorithm: type[BaseAlgorithm] | Callable[..., BaseAlgorithm], en
     """
     wrapper_kwargs = dict(wrapper_kwargs or {})
     wrapper_kwargs.setdefault("seed", algorithm_kwargs.get("seed"))
+    wrapper_kwargs.setdefault("masking", True)
     wrapper = SafeWrapper(env, abstract_model, **wrapper_kwargs)
     recorder = EpisodePolicyRecorder(wrapper) if record else None
     model = algorithm(policy, recorder if record else wrapper, **algorithm_kwargs)
@@ -168,13 +171,14 @@ def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyMo
 
     ``seed`` seeds the envs (``seed + i``) and, unless ``wrapper_kwargs`` give one, the shields'
     own streams (one seed, each copy's stream spawned apart); ``wrapper_kwargs`` go to every
-    SafeWrapper. The store is ``venv.envs[0].shared_statistics``. Example::
+    SafeWrapper (``masking`` defaults to True, as in :func:`shield_sb3`). The store is ``venv.envs[0].shared_statistics``. Example::
 
         venv = shield_vec_env("AlwaysSafe/Factored-v0", abstract_model, 4, seed=0)
         model = PPO("MlpPolicy", venv, seed=0)
         model.learn(10_000, callback=attach(model))
     """
     wrapper_kwargs.setdefault("seed", seed)
+    wrapper_kwargs.setdefault("masking", True)
     share = SharedStatistics() if share is None else share
     # make_vec_env asks for rgb_array rendering unless told otherwise, which text-rendered
     # envs such as the paper's refuse.
