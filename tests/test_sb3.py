@@ -335,3 +335,35 @@ def test_sb3_names_are_checked():
         sb3_hyperparameters("sac")
     with pytest.raises(ValueError, match="unknown SB3 algorithm 'sac'"):
         train_sb3("sac", gym.make(FACTORED), episodes=1, seed=0)
+
+
+def test_save_where_learn_stops_and_resume_with_the_model(tmp_path) -> None:
+    """learn(n) stops mid-episode: the model and the shield are saved there, loaded into a
+    new env and wrapper, and training goes on with every counted transition kept; on
+    CliffWalking (deterministic, ĉ < 1) no masked step may enter the cliff."""
+    from examples.setups import cliffwalking
+
+    def shield() -> SafeWrapper:
+        setup = cliffwalking(horizon=20)
+        return SafeWrapper(setup.env, setup.model, masking=True, seed=0)
+
+    wrapper = shield()
+    model = PPO("MlpPolicy", wrapper, seed=0, **SMALL_PPO)
+    model.learn(150, callback=attach(model))
+    assert 0 < wrapper._t < wrapper.horizon  # stopped inside an episode
+    model.save(tmp_path / "ppo")
+    wrapper.save(tmp_path / "shield.state")
+    seen = int(wrapper.counts.matrix.sum())
+    assert seen == wrapper.statistics.steps == model.num_timesteps
+    resumed = shield()
+    resumed.load(tmp_path / "shield.state")
+    # A fresh seed: seed=0 again would make the env replay its stream, which the shield
+    # would run but not count (docs/design.md §6.2).
+    again = PPO.load(tmp_path / "ppo", env=resumed, seed=1)
+    again.learn(150, callback=attach(again), reset_num_timesteps=False)
+    assert again.num_timesteps > model.num_timesteps
+    # Every step of both runs is counted once; the loaded shield began with a new episode.
+    assert int(resumed.counts.matrix.sum()) == resumed.statistics.steps == again.num_timesteps
+    assert resumed.statistics.cumulative_cost == 0.0
+    assert resumed.statistics.masked_episodes + resumed.statistics.certified_episodes == \
+        resumed.statistics.episodes

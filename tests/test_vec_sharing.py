@@ -226,10 +226,17 @@ def test_save_once_and_load_into_all_copies(tmp_path) -> None:
     (e,), alone = factored_copies(1)
     with pytest.raises(StateMismatchError, match="holds 2 copies, this one 1"):
         alone.load(path)
+    # Mid-episode: the step is in the saved counts, and the episode goes on in its copy.
     b.reset(seed=41)
     b.step(0)
-    with pytest.raises(RuntimeError, match="during an episode"):
-        shared.save(tmp_path / "mid.state")
+    shared.save(tmp_path / "mid.state")
+    (f, g), later = factored_copies(2, seed=1)
+    later.load(tmp_path / "mid.state")
+    assert later.counts.matrix.sum() == shared.counts.matrix.sum()
+    assert later.counts.episodes == shared.counts.episodes == 7
+    b.step(0)  # not disturbed
+    with pytest.raises(gym.error.ResetNeeded):
+        g.step(0)
 
 
 def test_a_bad_copy_field_is_named_and_nothing_is_taken() -> None:

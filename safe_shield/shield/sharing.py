@@ -191,14 +191,10 @@ class SharedStatistics:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the share once, atomically: the common data and each copy's own state
-        (statistics, RNG, fallback plan). No copy may be inside an episode that has stepped;
-        one that was only reset (as a DummyVecEnv leaves every copy after SB3's ``learn``)
-        is left out, and the loaded copies start with a reset: its start and reset seed are
-        recorded already, and nothing else of it happened."""
+        (statistics, RNG, fallback plan), at any step: an episode in progress goes on in its
+        copy, and the loaded copies start with a reset, as ``SafeWrapper.save`` says."""
         if not self._members:
             raise RuntimeError("no SafeWrapper shares these statistics yet: nothing to save")
-        for member in self._members:
-            member.require_between_episodes(unstepped=True)
         save_shared_file(path, {**self.state_dict(),
                                 "copies": [m.copy_state() for m in self._members]})
 

@@ -133,7 +133,7 @@ class SafeWrapper(gym.Wrapper):
     naming the provider), the env's observations, rewards, costs and flags
     (:class:`~safe_shield.errors.InvalidTransitionError`, naming the env, the state and the
     action). A failed ``reset`` or a refused step leaves no episode in progress: the wrapper
-    needs a reset. :meth:`save` works between episodes only.
+    needs a reset. :meth:`save` works at any step; a loaded wrapper needs a reset.
 
     ``info["shield"]`` (:class:`~safe_shield.shield.EpisodeReport`): ``proposed``,
     ``executed``, ``overridden``, ``mode`` (an :class:`EpisodeMode`), ``worst_case_cost``
@@ -582,13 +582,15 @@ class SafeWrapper(gym.Wrapper):
         the env's or the agent's), with the :meth:`fingerprint` they are valid for: data only
         (dicts, lists, JSON scalars and numpy arrays), as :meth:`save` writes it.
 
-        Only between episodes: the episode in progress (its plan, step and totals) is not part
-        of the state, so saving during one raises a RuntimeError instead of silently dropping
-        it. Finish the episode (or reset) first. A copy that shares its statistics raises a
-        RuntimeError too: save the share once (:meth:`SharedStatistics.save`).
+        At any step (SB3's ``learn(n)`` usually stops inside an episode): what the episode in
+        progress has seen so far is in the state (its start and transitions are counted as they
+        happen, its steps in ``statistics.steps``), and saving changes nothing, so the episode
+        goes on here as before. A wrapper that loads the state does not resume that episode
+        (its env is not saved): it needs a reset, and the abandoned episode, cut short, costs
+        at most what it would have cost in full, since costs are >= 0. A copy that shares its
+        statistics raises a RuntimeError: save the share once (:meth:`SharedStatistics.save`).
         """
         self._refuse_if_shared("save() / state_dict()")
-        self.require_between_episodes()
         return {**self._store.state_dict(), **self.copy_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -612,14 +614,6 @@ class SafeWrapper(gym.Wrapper):
                 "statistics: save or load them all at once through the share, "
                 "wrapper.shared_statistics.save(path) / .load(path) (docs/design.md §6.8)")
 
-    def require_between_episodes(self, *, unstepped: bool = False) -> None:
-        """Raise a RuntimeError during an episode (its state cannot be saved); ``unstepped``
-        accepts an episode that has taken no step yet (the state then leaves it out)."""
-        if self._report is not None and not self._done and not (unstepped and self._t == 0):
-            raise RuntimeError(
-                f"save() / state_dict() during an episode (step {self._t} of {self.horizon}): "
-                "the episode in progress cannot be saved; finish it (or call reset()) first")
-
     def copy_state(self) -> dict[str, Any]:
         """This copy's own part of a saved state: statistics, RNG state, fallback plan."""
         return {"statistics": asdict(self.statistics), "rng": self.rng.bit_generator.state,
@@ -641,8 +635,8 @@ class SafeWrapper(gym.Wrapper):
         self._done = True
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write :meth:`state_dict` to ``path`` atomically (between episodes only), sealed
-        with its format version and checksum (``safe_shield._io``; data only, no pickle)."""
+        """Write :meth:`state_dict` to ``path`` atomically (at any step), sealed with its
+        format version and checksum (``safe_shield._io``; data only, no pickle)."""
         save_file(path, self.state_dict())
 
     def load(self, path: str | os.PathLike) -> None:

@@ -171,7 +171,8 @@ def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyMo
 
     ``seed`` seeds the envs (``seed + i``) and, unless ``wrapper_kwargs`` give one, the shields'
     own streams (one seed, each copy's stream spawned apart); ``wrapper_kwargs`` go to every
-    SafeWrapper (``masking`` defaults to True, as in :func:`shield_sb3`). The store is ``venv.envs[0].shared_statistics``. Example::
+    SafeWrapper (``masking`` defaults to True, as in :func:`shield_sb3`). The store is
+    ``venv.envs[0].shared_statistics``. Example::
 
         venv = shield_vec_env("AlwaysSafe/Factored-v0", abstract_model, 4, seed=0)
         model = PPO("MlpPolicy", venv, seed=0)
