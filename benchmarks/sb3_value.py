@@ -1,6 +1,7 @@
 """Stable-Baselines3 agents under the shield: the value they reach, and at what cost.
 
-For each setup, agent (PPO, DQN) and shield variant (none; the episode shield, which runs the
+For each setup, agent (PPO, DQN, and sb3-contrib's MaskablePPO with ``maskable-ppo``, shielded
+only) and shield variant (none; the episode shield, which runs the
 agent's policy only when it is certified, else mixes it with π_A; masked, which keeps the
 agent's actions to certified action sets every episode), trained for ``--episodes`` episodes
 on ``--seeds`` seeds, prints:
@@ -10,7 +11,7 @@ on ``--seeds`` seeds, prints:
   optimum (LP1 on the true CMDP; optimum/value for a negative optimum), with π_A's (the
   least-cost fallback's) value above the table;
 - own: the share of those last episodes in which the agent's own policy ran (certified or
-  masked);
+  masked), and kept: the share of their steps that ran the agent's proposed action;
 - to 90%: the first episode whose 50-episode running mean of exact values is within 10% of
   the optimum (``-`` if none);
 - CPU ms/episode, and its ratio to the unshielded agent's.
@@ -27,12 +28,22 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 
+import gymnasium as gym
 import numpy as np
+import torch
+from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
 
 from safe_shield import SafeWrapper
 from safe_shield.evaluation import evaluate
 from safe_shield.experiments.user_setup import load_setup
-from safe_shield.integrations.sb3 import episode_outcomes, run_sb3
+from safe_shield.integrations.sb3 import (
+    EpisodePolicyRecorder,
+    EpisodeRecord,
+    attach,
+    episode_outcomes,
+    run_sb3,
+    sb3_hyperparameters,
+)
 from safe_shield.planning import least_cost_abstract_policy, solve
 
 SETUPS = {"frozenlake8x8": "examples.setups:frozenlake8x8",
@@ -52,12 +63,31 @@ def one_run(setup_name: str, agent: str, variant: str, seed: int,
         env = SafeWrapper(env, setup.model, seed=seed, masking=variant.startswith("masked"),
                           fallback="optimistic" if variant.endswith("optimistic") else None)
     start = time.process_time()
-    run = run_sb3(agent, env, episodes=episodes, seed=seed, cost_bound=setup.model.cost_bound)
+    if agent == "maskable-ppo":
+        records = maskable_ppo(env, episodes, seed)
+    else:
+        records = run_sb3(agent, env, episodes=episodes, seed=seed,
+                          cost_bound=setup.model.cost_bound).records
     cpu = time.process_time() - start
-    costs, values = episode_outcomes(run.records, setup.cmdp)
-    return {"costs": costs, "values": values, "modes": [str(r.mode) for r in run.records],
+    costs, values = episode_outcomes(records, setup.cmdp)
+    return {"costs": costs, "values": values, "modes": [str(r.mode) for r in records],
+            "kept": [1.0 - r.overrides / r.steps for r in records],
             "cpu": cpu / episodes, "slack": setup.model.cost_slack,
             "bound": setup.model.cost_bound}
+
+
+def maskable_ppo(env: gym.Env, episodes: int, seed: int) -> list[EpisodeRecord]:
+    """sb3-contrib's MaskablePPO with PPO's settings of :func:`sb3_hyperparameters`, reading
+    the shield's ``action_masks()``, trained as :func:`run_sb3` trains the others."""
+    from sb3_contrib import MaskablePPO
+
+    torch.set_num_threads(1)
+    recorder = EpisodePolicyRecorder(env)
+    model = MaskablePPO("MlpPolicy", recorder, seed=seed, device="cpu", verbose=0,
+                        **sb3_hyperparameters("ppo"))
+    model.learn(episodes * recorder.horizon,
+                callback=CallbackList([attach(model), StopTrainingOnMaxEpisodes(episodes)]))
+    return recorder.records[:episodes]
 
 
 def reference(setup_name: str) -> tuple[float, float]:
@@ -103,8 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for s in setups:
         optimum, fallback = refs[s]
         print(f"\n{s}: constrained optimum {optimum:.3f}, least-cost π_A {fallback:.3f}")
-        print(f"  {'agent':5} {'shield':8} {'viol':>5} {'final':>22} {'of opt':>7} "
-              f"{'own':>5} {'to 90%':>14} {'ms/ep':>7} {'× none':>7}")
+        print(f"  {'agent':5} {'shield':17} {'viol':>5} {'final':>22} {'of opt':>7} "
+              f"{'own':>5} {'kept':>5} {'to 90%':>14} {'ms/ep':>7} {'× none':>7}")
         for a in agents:
             base = np.mean([results[(s, a, "none", k)]["cpu"] for k in range(args.seeds)]) \
                 if "none" in variants else np.nan
@@ -114,11 +144,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 finals = np.array([np.mean(r["values"][-tail:]) for r in runs])
                 own = np.mean([np.mean([m in ("certified", "masked") for m in r["modes"][-tail:]])
                                for r in runs]) if v != "none" else np.nan
+                kept = np.mean([np.mean(r["kept"][-tail:]) for r in runs])
                 hits = [reached(r["values"], optimum) for r in runs]
                 hit = ",".join("-" if h is None else str(h) for h in hits)
                 cpu = np.mean([r["cpu"] for r in runs])
-                print(f"  {a:5} {v:8} {viol:5d} {finals.mean():8.3f} ({finals.min():.3f}.."
+                print(f"  {a:5} {v:17} {viol:5d} {finals.mean():8.3f} ({finals.min():.3f}.."
                       f"{finals.max():.3f}) {share(finals.mean(), optimum):7.2f} {own:5.2f} "
+                      f"{kept:5.2f} "
                       f"{hit:>14} {1e3 * cpu:7.1f} {cpu / base:7.2f}")
     return 0
 

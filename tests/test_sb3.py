@@ -367,3 +367,20 @@ def test_save_where_learn_stops_and_resume_with_the_model(tmp_path) -> None:
     assert resumed.statistics.cumulative_cost == 0.0
     assert resumed.statistics.masked_episodes + resumed.statistics.certified_episodes == \
         resumed.statistics.episodes
+
+
+def test_maskable_ppo_learns_inside_the_certified_sets() -> None:
+    """sb3-contrib's MaskablePPO reads SafeWrapper.action_masks(): in a masked episode it
+    proposes only actions of the cell's set, so the shield keeps every proposal, and no step
+    enters CliffWalking's cliff."""
+    from sb3_contrib import MaskablePPO
+
+    from examples.setups import cliffwalking
+
+    setup = cliffwalking(horizon=20)
+    wrapper = SafeWrapper(setup.env, setup.model, masking=True, seed=0)
+    model = MaskablePPO("MlpPolicy", wrapper, seed=0, **SMALL_PPO)
+    model.learn(256, callback=attach(model))
+    stats = wrapper.statistics
+    assert stats.masked_episodes > 0 and stats.steps >= 256
+    assert stats.overrides == 0 and stats.cumulative_cost == 0.0

@@ -113,6 +113,11 @@ class ExecutedActionCallback(BaseCallback):
             with th.no_grad():
                 index = th.as_tensor(rows, device=log_probs.device)
                 table = log_probabilities(self.model.policy, obs[index])
+                masks = self.locals.get("action_masks")
+                if masks is not None:  # MaskablePPO's log-probabilities are over the mask
+                    allowed = th.as_tensor(np.asarray(masks)[rows], device=table.device)
+                    table = th.where(allowed.bool(), table, -th.inf)
+                    table = table - th.logsumexp(table, dim=1, keepdim=True)
                 chosen = th.as_tensor(executed, device=table.device).long().unsqueeze(1)
                 new = table.gather(1, chosen).squeeze(1)
                 log_probs[index] = new.to(device=log_probs.device, dtype=log_probs.dtype)

@@ -72,7 +72,9 @@ def log_probabilities(policy: ActorCriticPolicy, obs) -> th.Tensor:
 
 
 class SB3PolicyProvider(PolicyProvider):
-    """The :class:`~safe_shield.PolicyProvider` of an SB3 PPO, A2C or DQN model.
+    """The :class:`~safe_shield.PolicyProvider` of an SB3 PPO, A2C or DQN model (or
+    sb3-contrib's MaskablePPO: its table is the unmasked policy, the one it proposes from
+    when a shield's masks allow every action).
 
     Args:
         model: the SB3 model (Discrete actions; Discrete or MultiDiscrete observations).
@@ -99,7 +101,10 @@ class SB3PolicyProvider(PolicyProvider):
                 f"the shield needs a Discrete action space, the model has {model.action_space}"
             )
         if isinstance(model, OnPolicyAlgorithm):
-            if not isinstance(model.policy, ActorCriticPolicy):
+            # SB3's actor-critic policies, and sb3-contrib's maskable one (MaskablePPO), which
+            # states its distribution through get_distribution too.
+            if not (isinstance(model.policy, ActorCriticPolicy)
+                    or callable(getattr(model.policy, "get_distribution", None))):
                 raise TypeError(f"unsupported on-policy policy {type(model.policy).__name__}")
             self.kind = "actor-critic"
         elif isinstance(model, DQN):
