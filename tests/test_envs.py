@@ -78,7 +78,7 @@ def test_register_envs_is_idempotent() -> None:
 
 
 @pytest.mark.parametrize("env_id", list(HORIZONS))
-@pytest.mark.parametrize("render_mode", [None, "ansi"])
+@pytest.mark.parametrize("render_mode", [None, "ansi", "rgb_array"])
 def test_check_env_passes_without_warnings(env_id: str, render_mode: str | None) -> None:
     env = gym.make(env_id, render_mode=render_mode)
     with warnings.catch_warnings(record=True) as caught:
@@ -603,3 +603,56 @@ def test_evaluate_agrees_with_monte_carlo(env_id: str, n_rollouts: int, seed: in
     for sample, target in [(returns, exact.value), (costs, exact.cost)]:
         se = sample.std(ddof=1) / np.sqrt(len(sample))
         assert abs(sample.mean() - target) <= 4 * se + 1e-9, (sample.mean(), target, se)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_check_env_passes_on_the_shield_and_its_spec_makes_it_again(env_id: str) -> None:
+    """gymnasium's checker on SafeWrapper around each registered env; it warns only that the
+    env is wrapped (it prefers the raw env) and, as it resets twice with seed 123, that the
+    second reset replays a stream the shield does not count again."""
+    from safe_shield import AbstractSafetyModel, ReplayWarning
+
+    env = gym.make(env_id)
+    shielded = SafeWrapper(env, AbstractSafetyModel.from_env(env), masking=True, seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(shielded)
+    unexpected = [str(w.message) for w in caught if not (
+        issubclass(w.category, ReplayWarning) or "different from the unwrapped" in str(w.message))]
+    assert unexpected == []
+    again = gym.make(shielded.spec)
+    assert isinstance(again, SafeWrapper) and again.model is shielded.model
+    assert again.masking and again.spec.kwargs == shielded.spec.kwargs
+
+
+def test_a_shield_without_a_model_says_what_it_needs() -> None:
+    with pytest.raises(TypeError, match="`model` must be an AbstractSafetyModel.*got None"):
+        SafeWrapper(gym.make(SIMPLE), None)
+
+
+def test_rgb_array_draws_the_grid_with_the_agent() -> None:
+    """CliffWalking 4×6 at its start (row 2, col 0): 40×60 pixels, the start cell red, the
+    goal (terminal) black."""
+    env = gym.make(CLIFF, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    cell = env.unwrapped.CELL
+    assert frame.shape == (4 * cell, 6 * cell, 3) and frame.dtype == np.uint8
+    centre = cell // 2
+    start = int(env.unwrapped.state)
+    row, col = divmod(start, 6)
+    assert frame[row * cell + centre, col * cell + centre].tolist() == [220, 40, 40]
+    goal = int(np.flatnonzero(env.unwrapped.cmdp.terminal)[0])
+    row, col = divmod(goal, 6)
+    assert frame[row * cell + centre, col * cell + centre].tolist() == [30, 30, 30]
+
+
+def test_sb3_builds_the_envs_by_id() -> None:
+    """SB3 asks for rgb_array rendering when it makes an env from its id."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env(SIMPLE, n_envs=2, seed=0)
+    assert venv.num_envs == 2 and venv.render_mode == "rgb_array"
+    PPO("MlpPolicy", FACTORED, n_steps=64, batch_size=64, seed=0).learn(256)

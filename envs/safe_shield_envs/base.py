@@ -179,11 +179,14 @@ class TabularEnv(gym.Env[int, int]):
     ``env.unwrapped.cmdp`` is the true model, ``env.unwrapped.structure`` its factored
     structure and :meth:`default_abstraction` the abstract model a shield or an
     abstraction-based learner is given. Subclasses override :meth:`_render_text` for
-    ``render_mode="ansi"`` and :meth:`default_abstraction` where the paper abstracts otherwise.
+    ``render_mode="ansi"``, :meth:`grid_shape` for the layout of ``render_mode="rgb_array"``
+    (one cell per state: the current one red, terminal ones black, states with a costly
+    action orange) and :meth:`default_abstraction` where the paper abstracts otherwise.
     """
 
-    # render_fps only silences gymnasium's render checker; text rendering has no frame rate.
-    metadata: dict[str, Any] = {"render_modes": ["ansi"], "render_fps": 4}
+    metadata: dict[str, Any] = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+    #: Pixels per state cell of the ``rgb_array`` drawing.
+    CELL = 10
 
     def __init__(
         self,
@@ -274,15 +277,36 @@ class TabularEnv(gym.Env[int, int]):
             raise ValueError(f"invalid action {action!r}: expected an integer in [0, {n})")
         return a
 
-    def render(self) -> str | None:  # type: ignore[override]
-        """The current state as text when ``render_mode="ansi"``; ``None`` (with a warning)
-        when no render mode was given, as gymnasium's toy-text envs do."""
+    def render(self) -> str | np.ndarray | None:  # type: ignore[override]
+        """The current state as text when ``render_mode="ansi"``, as an RGB array (uint8)
+        when ``"rgb_array"``; ``None`` (with a warning) when no render mode was given, as
+        gymnasium's toy-text envs do."""
         if self.render_mode is None:
-            gym.logger.warn(
-                "render() called without a render mode; make the env with render_mode='ansi'"
-            )
+            gym.logger.warn("render() called without a render mode; make the env with "
+                            "render_mode='ansi' or 'rgb_array'")
             return None
+        if self.render_mode == "rgb_array":
+            return self._render_frame()
         return self._render_text()
+
+    def grid_shape(self) -> tuple[int, int]:
+        """(rows, cols) of the ``rgb_array`` drawing, states in row-major order: one row for
+        up to 16 states, else a near-square grid."""
+        n = self.cmdp.n_states
+        cols = n if n <= 16 else math.ceil(math.sqrt(n))
+        return math.ceil(n / cols), cols
+
+    def _render_frame(self) -> np.ndarray:
+        rows, cols = self.grid_shape()
+        colours = np.full((rows * cols, 3), 220, dtype=np.uint8)  # light grey
+        colours[: self.cmdp.n_states][(self.cmdp.costs > 0).any(axis=1)] = (245, 170, 80)
+        colours[: self.cmdp.n_states][self.cmdp.terminal] = (30, 30, 30)
+        if self.state is not None:
+            colours[self.state] = (220, 40, 40)
+        cells = colours.reshape(rows, cols, 3)
+        frame = np.repeat(np.repeat(cells, self.CELL, axis=0), self.CELL, axis=1)
+        frame[:: self.CELL] = frame[:, :: self.CELL] = 120  # grid lines
+        return frame
 
     def _render_text(self) -> str:
         if self.state is None:

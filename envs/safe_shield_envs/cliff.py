@@ -129,6 +129,10 @@ class CliffWalkingCostEnv(TabularEnv):
         return AbstractSafetyModel.from_cmdp(self.cmdp,
                                              np.arange(self.cmdp.n_states, dtype=np.int64))
 
+    def grid_shape(self) -> tuple[int, int]:
+        """The grid itself (state = row·cols + col)."""
+        return self.shape
+
     def _render_text(self) -> str:
         rows, cols = self.shape
         lines = []

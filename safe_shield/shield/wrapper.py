@@ -49,7 +49,7 @@ from .trust import (
 
 __all__ = ["SafeWrapper"]
 
-class SafeWrapper(gym.Wrapper):
+class SafeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Shield a Discrete/MultiDiscrete-observation, Discrete-action env with an abstract model.
 
     Args:
@@ -154,7 +154,18 @@ class SafeWrapper(gym.Wrapper):
                  monitor: MismatchMonitor | str | None = "stop",
                  factors: TransitionFactors | None = None,
                  share: SharedStatistics | SafeWrapper | None = None) -> None:
+        # What env.spec records, so that check_env and gym.make(spec) can make the wrapper
+        # again: by reference, not copied (a provider may hold a network, a share is the point
+        # of sharing), so a wrapper made again uses this one's model, provider and share=.
+        gym.utils.RecordConstructorArgs.__init__(
+            self, _disable_deepcopy=True, model=model, provider=provider, horizon=horizon,
+            initial=initial, confidence=confidence, fallback=fallback, mixing=mixing,
+            masking=masking, method=method, tighten=tighten, seed=seed, monitor=monitor,
+            factors=factors, share=share)
         super().__init__(env)
+        if not isinstance(model, AbstractSafetyModel):
+            raise TypeError(f"`model` must be an AbstractSafetyModel (the known abstract "
+                            f"safety model, e.g. AbstractSafetyModel.from_cmdp), got {model!r}")
         #: The flat state index in ``range(S)`` of an observation.
         self.state_index = StateIndex(env.observation_space)
         sizes = (self.state_index.n_states, check_action_space(env.action_space))

@@ -181,8 +181,8 @@ def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyMo
     wrapper_kwargs.setdefault("seed", seed)
     wrapper_kwargs.setdefault("masking", True)
     share = SharedStatistics() if share is None else share
-    # make_vec_env asks for rgb_array rendering unless told otherwise, which text-rendered
-    # envs such as the paper's refuse.
+    # make_vec_env asks for rgb_array rendering unless told otherwise, which gymnasium's
+    # toy-text envs draw with pygame (not a dependency); the shield renders nothing itself.
     if isinstance(env_id, str):
         env_kwargs = {"render_mode": None, **(env_kwargs or {})}
     return make_vec_env(env_id, n_envs, seed=seed, env_kwargs=env_kwargs,
