@@ -36,6 +36,7 @@ from pathlib import Path
 
 import gymnasium as gym
 
+from . import __version__
 from .config import DEFAULT_CONFIDENCE, Preset
 from .errors import DamagedFileError, DiskFullError, Terminated
 from .experiments.builders import FALLBACKS
@@ -316,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="safe-shield",
         description="Safe reinforcement learning with the AlwaysSafe shield (AAMAS 2021).",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in _SUBCOMMANDS:
         add(subparsers)

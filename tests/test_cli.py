@@ -45,6 +45,16 @@ def test_console_script_help() -> None:
     assert "simple" in done.stdout and "factored" in done.stdout and "cliff" in done.stdout
 
 
+def test_version_and_python_dash_m() -> None:
+    done = subprocess.run([sys.executable, "-m", "safe_shield", "--version"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"safe-shield {importlib.metadata.version('safe-shield')}"
+    done = subprocess.run([sys.executable, "-m", "safe_shield", "compare", "--help"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "--setup" in done.stdout
+
+
 @pytest.mark.parametrize("argv", [[], ["reproduce"], ["reproduce", "nope"],
                                   ["reproduce", "simple", "--seeds", "0"],
                                   ["reproduce", "simple", "--preset", "hoeffding"],

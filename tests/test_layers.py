@@ -176,7 +176,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("agents", ("agents",)),
     ("integrations", ("integrations",)),
     ("experiments", ("experiments",)),
-    ("command line", ("cli",)),
+    ("command line", ("cli", "__main__")),
 )
 
 

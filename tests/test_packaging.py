@@ -28,3 +28,11 @@ def _on_disk() -> set[str]:
 def test_every_package_is_listed_for_the_wheel() -> None:
     assert "safe_shield.shield" in _on_disk()
     assert _on_disk() == _listed()
+
+
+def test_the_package_says_it_is_typed_and_ships_its_licence() -> None:
+    text = (ROOT / "pyproject.toml").read_text()
+    assert (ROOT / "safe_shield" / "py.typed").exists()
+    assert re.search(r'^safe_shield = \["py.typed"\]', text, flags=re.M)
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+    assert 'license-files = ["LICENSE"]' in text
