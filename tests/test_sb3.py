@@ -384,3 +384,30 @@ def test_maskable_ppo_learns_inside_the_certified_sets() -> None:
     stats = wrapper.statistics
     assert stats.masked_episodes > 0 and stats.steps >= 256
     assert stats.overrides == 0 and stats.cumulative_cost == 0.0
+
+
+def test_the_logger_holds_the_shields_figures(tmp_path) -> None:
+    """After a short learn() with attach, SB3's CSV output has the shield's columns; on
+    CliffWalking under masking every episode costs 0 and runs masked or certified."""
+    import csv
+
+    from stable_baselines3.common.logger import configure
+
+    from examples.setups import cliffwalking
+
+    setup = cliffwalking(horizon=20)
+    wrapper = SafeWrapper(setup.env, setup.model, masking=True, seed=0)
+    model = PPO("MlpPolicy", wrapper, seed=0, **SMALL_PPO)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256, callback=attach(model, lagrangian=True))
+    with open(tmp_path / "progress.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert rows
+    last = rows[-1]
+    for key in ("ep_cost_mean", "ep_ret_mean", "certified_share", "masked_share", "mixed_share",
+                "fallback_share", "override_rate", "cost_bound", "lambda"):
+        assert f"shield/{key}" in last, key
+    assert float(last["shield/ep_cost_mean"]) == 0.0
+    assert float(last["shield/masked_share"]) + float(last["shield/certified_share"]) == 1.0
+    assert float(last["shield/cost_bound"]) == setup.model.cost_bound
+    assert float(last["shield/ep_ret_mean"]) < 0  # −1 per step

@@ -11,6 +11,7 @@ The modules, each using only those above it in this list:
 - :mod:`.agents`: the agents the comparison trains and their hyper-parameters;
 - :mod:`.evaluation`: the exact evaluation of played episodes (a mixed plan as its mixture);
 - :mod:`.tables`: :class:`SB3PolicyProvider`, a model's policy as the shield's table;
+- :mod:`.metrics`: :class:`ShieldMetrics`, the shield's figures in SB3's logger;
 - :mod:`.recorder`: :class:`ExecutedActionCallback` (learn the executed action),
   :class:`EpisodeRecord`, :class:`EpisodePolicyRecorder`;
 - :mod:`.lagrangian`: :class:`LagrangianCallback` (reward − λ·cost, λ by a PID Lagrangian);
@@ -43,6 +44,7 @@ _EXTRA = ("stable_baselines3", "torch")
 #: The module of each name that needs Stable-Baselines3, imported on first use.
 _DEFERRED = {
     "SB3PolicyProvider": "tables",
+    "ShieldMetrics": "metrics",
     "EpisodePolicyRecorder": "recorder",
     "EpisodeRecord": "recorder",
     "ExecutedActionCallback": "recorder",
@@ -78,6 +80,7 @@ __all__ = [
     "SB3Agent",
     "SB3PolicyProvider",
     "SB3Run",
+    "ShieldMetrics",
     "Shielded",
     "attach",
     "attach_lagrangian",

@@ -354,6 +354,7 @@ class LagrangianCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        self.logger.record("shield/lambda", float(self.lam))
         # Before the gradient steps: every stored reward with the λ in force now.
         if self._raw is None or self.lam == self._buffer_lam:
             return

@@ -37,6 +37,7 @@ from ...cmdp import TabularCMDP
 from ...shield.spaces import episode_horizon
 from ...shield.wrapper import SafeWrapper
 from .evaluation import episode_evaluation
+from .metrics import ShieldMetrics
 from .tables import SB3PolicyProvider, all_observations, log_probabilities
 
 __all__ = ["EpisodePolicyRecorder", "EpisodeRecord", "ExecutedActionCallback", "connect",
@@ -49,7 +50,10 @@ class ExecutedActionCallback(BaseCallback):
     Per step it reads ``info["shield"]["executed"]`` of every shielded sub-env and writes it
     in place into the model's ``actions`` (PPO/A2C, with ``log_probs`` recomputed for the
     executed actions) or ``buffer_actions`` (DQN) before SB3 stores the transition. Sub-envs
-    without a shield are left alone. ``overrides`` counts the actions it rewrote.
+    without a shield are left alone. ``overrides`` counts the actions it rewrote. At each
+    rollout's end it records the shield's episode figures in the model's logger
+    (:class:`~safe_shield.integrations.sb3.metrics.ShieldMetrics`: ``shield/ep_cost_mean``,
+    ...).
 
     Raises RuntimeError when the proposal the shield saw differs from the model's (a wrapper
     between them changes actions) or when SB3's ``collect_rollouts`` no longer exposes the
@@ -63,12 +67,16 @@ class ExecutedActionCallback(BaseCallback):
         super().__init__(verbose)
         self.provider = provider
         self.overrides = 0
+        self.metrics = ShieldMetrics()
 
     def _on_training_start(self) -> None:
         if not isinstance(self.model, OnPolicyAlgorithm | OffPolicyAlgorithm):
             raise TypeError(f"unsupported algorithm {type(self.model).__name__}")
         if self.provider is not None:
             self.provider.training = True
+
+    def _on_rollout_end(self) -> None:
+        self.metrics.record(self.logger)
 
     def _on_training_end(self) -> None:
         if self.provider is not None:
@@ -84,6 +92,7 @@ class ExecutedActionCallback(BaseCallback):
                 "is not supported by ExecutedActionCallback"
             )
         actions = self.locals["actions" if on_policy else "buffer_actions"]
+        self.metrics.observe(self.locals["infos"])
         changed: list[tuple[int, int]] = []
         for i, info in enumerate(self.locals["infos"]):
             shield = info.get("shield")
