@@ -38,7 +38,7 @@ import gymnasium as gym
 
 from . import __version__
 from .config import DEFAULT_CONFIDENCE, Preset
-from .errors import DamagedFileError, DiskFullError, Terminated
+from .errors import DamagedFileError, DiskFullError, ResultsMismatchError, Terminated
 from .experiments.builders import FALLBACKS
 from .experiments.compare import AGENTS, run_compare
 from .experiments.compare_results import format_compare
@@ -46,7 +46,7 @@ from .experiments.executors import EXECUTORS
 from .experiments.runner import run_experiment
 from .experiments.setups import SETUP_KEYS, SETUPS, get_setup
 from .experiments.summary import format_summary
-from .experiments.user_setup import parse_setup_args
+from .experiments.user_setup import SetupError, parse_setup_args
 
 __all__ = ["build_parser", "main"]
 
@@ -365,6 +365,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             name = signal.Signals(signum).name
             print(f"safe-shield: stopped by {name}; {args.resume}", file=sys.stderr)
             return 128 + int(signum)
+        except (SetupError, ResultsMismatchError) as mistake:  # the user's: one line, exit 2
+            print(f"safe-shield: {mistake}", file=sys.stderr)
+            return 2
         except DamagedFileError as damaged:  # one line per damaged file, with what to do
             print(f"safe-shield: {damaged}", file=sys.stderr)
             return 1

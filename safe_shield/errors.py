@@ -20,6 +20,7 @@ __all__ = [
     "InvalidTransitionError",
     "ProgramTooLargeError",
     "ReplayWarning",
+    "ResultsMismatchError",
     "SolverError",
     "StateMismatchError",
     "Terminated",
@@ -163,6 +164,11 @@ class DiskFullError(OSError):
 class StateMismatchError(ValueError):
     """A saved state was made by a differently configured object; the message names every
     difference (saved value, then this object's)."""
+
+
+class ResultsMismatchError(ValueError):
+    """A results folder or file belongs to another configuration or task than the run that
+    would write into it; the message says which, and what to do."""
 
 
 class ProgramTooLargeError(MemoryError):

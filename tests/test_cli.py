@@ -125,3 +125,31 @@ def test_the_version_is_written_once_in_pyproject() -> None:
     (written,) = re.findall(r'^version = "([^"]+)"$', (root / "pyproject.toml").read_text(),
                             flags=re.MULTILINE)
     assert safe_shield.__version__ == importlib.metadata.version("safe-shield") == written
+
+
+@pytest.mark.parametrize("setup", [["--setup", "nomodule:f"],
+                                   ["--setup", "examples.setups:nofunction"],
+                                   ["--setup", "examples.setups:TAXI_DANGER"],
+                                   ["--setup", "examples.setups:taxi", "--setup-arg", "nokey=1"]])
+def test_a_bad_setup_is_one_line_and_exit_two(setup: list[str], tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "safe_shield", "compare", *setup,
+                           "--episodes", "2", "--seeds", "1", "--agents", "ppo",
+                           "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("safe-shield: setup ")
+
+
+def test_an_out_folder_of_another_configuration_is_one_line_and_exit_two(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    common = ["compare", "--env", "AlwaysSafe/Simple-v0", "--agents", "alwayssafe", "--seeds",
+              "1", "--out", str(out), "--no-progress"]
+    assert main([*common, "--episodes", "2"]) == 0
+    capsys.readouterr()
+    assert main([*common, "--episodes", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another configuration" in err[0]

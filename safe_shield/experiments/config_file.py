@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .._io import read_checked, write_checked
-from ..errors import DamagedFileError
+from ..errors import DamagedFileError, ResultsMismatchError
 
 __all__ = ["check_config"]
 
@@ -35,7 +35,7 @@ def check_config(folder: Path, config: dict[str, Any]) -> None:
             raise DamagedFileError(path, f"verified but not JSON ({error})",
                                    _CONFIG_REMEDY) from None
         if old != config:
-            raise ValueError(
+            raise ResultsMismatchError(
                 f"{folder} holds results of another configuration ({old}), not {config}; "
                 "choose another output folder or delete that one"
             )

@@ -19,7 +19,7 @@ import numpy as np
 
 from .._io import read_sealed, write_sealed
 from ..config import DEFAULT_CONFIDENCE, ConfidenceConfig
-from ..errors import DamagedFileError
+from ..errors import DamagedFileError, ResultsMismatchError
 from .compare_results import CompareRun
 from .problem import SetupArgs, sorted_setup_args
 
@@ -110,8 +110,9 @@ def read_result(path: str | os.PathLike, config: Configuration) -> CompareRun:
         raise DamagedFileError(path, f"verified but not a comparison result ({error!r})",
                                _RESULT_REMEDY) from None
     if stored != config.to_dict():
-        raise ValueError(f"{path} holds the result of another configuration ({stored}), not "
-                         f"{config.to_dict()}; delete it to re-run that configuration")
+        raise ResultsMismatchError(
+            f"{path} holds the result of another configuration ({stored}), not "
+            f"{config.to_dict()}; delete it to re-run that configuration")
     n = config.episodes
     if costs.shape != (n,) or values.shape != (n,) or weights.shape != (n,) \
             or len(modes) != n or math.isnan(bound):

@@ -20,7 +20,7 @@ import numpy as np
 
 from .._io import read_checked, read_sealed_data, write_checked, write_sealed_data
 from .._state import fields, integer_array, real, rng_state
-from ..errors import DELETE_TO_RERUN, DamagedFileError, InvalidStateError
+from ..errors import DELETE_TO_RERUN, DamagedFileError, InvalidStateError, ResultsMismatchError
 from .results_csv import CSV_KIND, CSV_VERSION
 from .tasks import TASK_COLUMNS, Task
 
@@ -105,7 +105,7 @@ def read_checkpoint(path: Path, task: Task, meta: dict[str, Any]) -> dict[str, A
     except InvalidStateError as error:
         raise DamagedFileError(path, f"verified but not a checkpoint ({error})") from None
     if state["task"] != json.loads(json.dumps(meta)):  # as the file holds it
-        raise ValueError(f"{path} belongs to another task ({state['task']}), not {meta}; "
+        raise ResultsMismatchError(f"{path} belongs to another task ({state['task']}), not {meta}; "
                          "delete it to start afresh")
     episode = state["episode"]
     if isinstance(episode, bool) or not isinstance(episode, int) \
