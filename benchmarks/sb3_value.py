@@ -46,8 +46,8 @@ from safe_shield.integrations.sb3 import (
 )
 from safe_shield.planning import least_cost_abstract_policy, solve
 
-SETUPS = {"frozenlake8x8": "examples.setups:frozenlake8x8",
-          "cliffwalking": "examples.setups:cliffwalking"}
+SETUPS = {"frozenlake8x8": "safe_shield.experiments.toy_text:frozenlake8x8",
+          "cliffwalking": "safe_shield.experiments.toy_text:cliffwalking"}
 #: none: unshielded; episode: the shield of whole policies (mixing on); masked: certified
 #: action sets (``masking=True``); masked-optimistic: with LP4's reward-seeking π_A.
 VARIANTS = ("none", "episode", "masked", "masked-optimistic")

@@ -27,7 +27,7 @@ episodes. Every call reports wall time, CPU time (``time.process_time``: the mac
 shared) and the subprocess's peak resident memory (``ru_maxrss``, which includes building
 the setup: the setup-only peak is printed per row).
 
-Rows: FrozenLake-v1 4x4 and 8x8 (:mod:`examples.setups`, holes and goal merged) and
+Rows: FrozenLake-v1 4x4 and 8x8 (:mod:`safe_shield.experiments.toy_text`, holes and goal merged) and
 CliffWalking-v1 4x12 (cost 1 per step into the cliff, :mod:`examples.custom_env`, identity
 abstraction) at H = 20, 50, 100; Taxi-v4 (position abstraction, 25 abstract states) at
 H = 50 and 200; random sparse CMDPs with S = 1000, 3000 and 10,000, A = 4, about 5
@@ -210,7 +210,7 @@ def build_row(name: str, episodes: int, seed: int) -> Row:
         setup = getattr(setups, env_name)(horizon=h)
         env, cmdp, model = setup.env, setup.cmdp, setup.model
     elif env_name == "taxi":
-        from examples.setups import taxi
+        from safe_shield.experiments.toy_text import taxi
 
         setup = taxi(horizon=h)
         env, cmdp, model = setup.env, setup.cmdp, setup.model

@@ -69,7 +69,7 @@ def _terminal_hint(cmdp: TabularCMDP, phi: np.ndarray, s1: int, s2: int,
             "where and whether an episode ends must be part of the abstract state. If ending "
             "the episode is the only difference, an abstract model built from the same "
             "CMDP without episode ends is still safe (costs are non-negative, so a terminal "
-            "state only stops cost): see examples/setups.py, continuing_cmdp")
+            "state only stops cost): see safe_shield/experiments/toy_text.py, continuing_cmdp")
 
 
 def cost_ancestors(cost_parents: Sequence[str], transition_parents: dict[str, Sequence[str]],

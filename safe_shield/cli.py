@@ -138,8 +138,9 @@ def _without_true_cmdp(env_id: str) -> str | None:
     if not known:
         return (f"compare needs an env with a known true CMDP to evaluate the policies "
                 f"exactly (an AlwaysSafe/* env), and --env {env_id} has none; for your own "
-                f"env write a setup and pass --setup module:function (examples/setups.py has "
-                f"FrozenLake and Taxi, e.g. --setup examples.setups:frozenlake4x4)")
+                f"env write a setup and pass --setup module:function (the shipped ones cover "
+                f"FrozenLake, CliffWalking and Taxi, e.g. --setup "
+                f"safe_shield.experiments.toy_text:frozenlake4x4)")
     return None
 
 
@@ -149,7 +150,8 @@ _COMPARE_ENV = "AlwaysSafe/Factored-v0"
 def _add_setup_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--setup", default=None, metavar="MODULE:FUNCTION",
                         help="a user setup: a function returning a UserSetup (env, abstract "
-                             "model, true CMDP or None), e.g. examples.setups:frozenlake8x8")
+                             "model, true CMDP or None), e.g. "
+                             "safe_shield.experiments.toy_text:frozenlake8x8")
     parser.add_argument("--setup-arg", dest="setup_arg", action="append", default=[],
                         type=_setup_arg, metavar="KEY=VALUE",
                         help="keyword argument of the setup function (repeatable; ints, "

@@ -128,9 +128,10 @@ def test_the_version_is_written_once_in_pyproject() -> None:
 
 
 @pytest.mark.parametrize("setup", [["--setup", "nomodule:f"],
-                                   ["--setup", "examples.setups:nofunction"],
-                                   ["--setup", "examples.setups:TAXI_DANGER"],
-                                   ["--setup", "examples.setups:taxi", "--setup-arg", "nokey=1"]])
+                                   ["--setup", "safe_shield.experiments.toy_text:nofunction"],
+                                   ["--setup", "safe_shield.experiments.toy_text:TAXI_DANGER"],
+                                   ["--setup", "safe_shield.experiments.toy_text:taxi",
+                                    "--setup-arg", "nokey=1"]])
 def test_a_bad_setup_is_one_line_and_exit_two(setup: list[str], tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-m", "safe_shield", "compare", *setup,
                            "--episodes", "2", "--seeds", "1", "--agents", "ppo",

@@ -341,7 +341,7 @@ def test_save_where_learn_stops_and_resume_with_the_model(tmp_path) -> None:
     """learn(n) stops mid-episode: the model and the shield are saved there, loaded into a
     new env and wrapper, and training goes on with every counted transition kept; on
     CliffWalking (deterministic, ĉ < 1) no masked step may enter the cliff."""
-    from examples.setups import cliffwalking
+    from safe_shield.experiments.toy_text import cliffwalking
 
     def shield() -> SafeWrapper:
         setup = cliffwalking(horizon=20)
@@ -375,7 +375,7 @@ def test_maskable_ppo_learns_inside_the_certified_sets() -> None:
     enters CliffWalking's cliff."""
     from sb3_contrib import MaskablePPO
 
-    from examples.setups import cliffwalking
+    from safe_shield.experiments.toy_text import cliffwalking
 
     setup = cliffwalking(horizon=20)
     wrapper = SafeWrapper(setup.env, setup.model, masking=True, seed=0)
@@ -393,7 +393,7 @@ def test_the_logger_holds_the_shields_figures(tmp_path) -> None:
 
     from stable_baselines3.common.logger import configure
 
-    from examples.setups import cliffwalking
+    from safe_shield.experiments.toy_text import cliffwalking
 
     setup = cliffwalking(horizon=20)
     wrapper = SafeWrapper(setup.env, setup.model, masking=True, seed=0)

@@ -1,4 +1,5 @@
-"""User setups (examples/setups.py) and their loader (safe_shield/experiments/user_setup.py).
+"""The shipped setups (safe_shield/experiments/toy_text.py) and the loader of any setup
+(safe_shield/experiments/user_setup.py).
 
 Expected values are hand-computed from the maps (FrozenLake moves the intended way or to
 either side with probability 1/3 each; Taxi moves deterministically, or 0.8 / 0.1 / 0.1 when
@@ -37,7 +38,12 @@ USER_MODULE = '''
 import gymnasium as gym
 import numpy as np
 
-from examples.setups import continuing_cmdp, frozenlake4x4, taxi_cost, taxi_position_phi
+from safe_shield.experiments.toy_text import (
+    continuing_cmdp,
+    frozenlake4x4,
+    taxi_cost,
+    taxi_position_phi,
+)
 from safe_shield import AbstractSafetyModel, TabularCMDP
 from safe_shield.experiments.user_setup import UserSetup
 
@@ -68,10 +74,10 @@ def naive_taxi():
 
 @pytest.fixture(scope="module", autouse=True)
 def setups():
-    """examples.setups, with the repository root and a user module directory on sys.path."""
+    """The shipped setups, with the repository root on sys.path."""
     with pytest.MonkeyPatch.context() as patch:
         patch.syspath_prepend(str(ROOT))
-        yield importlib.import_module("examples.setups")
+        yield importlib.import_module("safe_shield.experiments.toy_text")
 
 
 @pytest.fixture(scope="module")
@@ -113,10 +119,10 @@ def reward_optimal_min_cost(cmdp: TabularCMDP, tol: float = 1e-9) -> tuple[float
 # --- Loading and the abstraction -----------------------------------------------------------
 
 @pytest.mark.parametrize("spec, kwargs, sizes, horizon", [
-    ("examples.setups:frozenlake4x4", {}, (16, 12, 4), 30),
-    ("examples.setups:frozenlake8x8", {}, (64, 54, 4), 100),
-    ("examples.setups:taxi", {}, (500, 25, 6), 50),
-    ("examples.setups:taxi", {"rainy": True, "horizon": 20}, (500, 25, 6), 20),
+    ("safe_shield.experiments.toy_text:frozenlake4x4", {}, (16, 12, 4), 30),
+    ("safe_shield.experiments.toy_text:frozenlake8x8", {}, (64, 54, 4), 100),
+    ("safe_shield.experiments.toy_text:taxi", {}, (500, 25, 6), 50),
+    ("safe_shield.experiments.toy_text:taxi", {"rainy": True, "horizon": 20}, (500, 25, 6), 20),
 ])
 def test_setups_load_with_the_stated_sizes(spec, kwargs, sizes, horizon):
     setup = load_setup(spec, **kwargs)
@@ -310,8 +316,10 @@ def test_taxi_lifted_policies_cost_at_most_their_abstract_cost(setups):
 
 # --- load_setup's errors ---------------------------------------------------------------------
 
-@pytest.mark.parametrize("spec", ["examples.setups", "examples.setups:", ":taxi", "a:b:c",
-                                  "examples..setups:taxi", "examples.setups:taxi()", 42])
+@pytest.mark.parametrize("spec", ["safe_shield.experiments.toy_text",
+                                  "safe_shield.experiments.toy_text:", ":taxi", "a:b:c",
+                                  "examples..setups:taxi",
+                                  "safe_shield.experiments.toy_text:taxi()", 42])
 def test_malformed_spec(spec):
     with pytest.raises(SetupError, match="expected 'module:function'"):
         load_setup(spec)
@@ -332,14 +340,15 @@ def test_module_with_a_missing_dependency(user_modules):
 
 def test_missing_or_non_callable_function(user_modules):
     with pytest.raises(SetupError, match=r"has no function 'nope'; its functions: .*taxi"):
-        load_setup("examples.setups:nope")
+        load_setup("safe_shield.experiments.toy_text:nope")
     with pytest.raises(SetupError, match="'NOT_A_FUNCTION' is a int, not a function"):
         load_setup(f"{user_modules[0]}:NOT_A_FUNCTION")
 
 
 def test_the_working_directory_is_searched_and_sys_path_restored(tmp_path, monkeypatch):
     # An installed console script does not put the working directory on sys.path.
-    (tmp_path / "cwd_setups_xyz.py").write_text("from examples.setups import frozenlake4x4\n")
+    (tmp_path / "cwd_setups_xyz.py").write_text(
+        "from safe_shield.experiments.toy_text import frozenlake4x4\n")
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
     monkeypatch.delitem(sys.modules, "cwd_setups_xyz", raising=False)
@@ -352,7 +361,7 @@ def test_the_working_directory_is_searched_and_sys_path_restored(tmp_path, monke
 def test_unknown_keyword():
     with pytest.raises(SetupError, match=r"does not accept the arguments \['slippery'\].*"
                                          r"taxi\(horizon"):
-        load_setup("examples.setups:taxi", slippery=True)
+        load_setup("safe_shield.experiments.toy_text:taxi", slippery=True)
 
 
 def test_wrong_return_type(user_modules):
@@ -453,7 +462,7 @@ def test_user_setup_rejects_an_unreachable_bound(lake):
 def test_a_loaded_setup_runs_under_the_shield():
     from safe_shield import SafeWrapper
 
-    setup = load_setup("examples.setups:frozenlake4x4", horizon=8)
+    setup = load_setup("safe_shield.experiments.toy_text:frozenlake4x4", horizon=8)
     wrapper = SafeWrapper(setup.env, setup.model, seed=0)
     for k in range(2):
         obs, _ = wrapper.reset(seed=k)

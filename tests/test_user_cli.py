@@ -27,10 +27,10 @@ from safe_shield.experiments.results_csv import read_csv
 from safe_shield.experiments.user_setup import SetupError, parse_setup_args
 
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = "examples.setups:frozenlake4x4"
+LAKE = "safe_shield.experiments.toy_text:frozenlake4x4"
 
 USER_MODULE = '''
-from examples.setups import frozenlake4x4
+from safe_shield.experiments.toy_text import frozenlake4x4
 from safe_shield.experiments.user_setup import UserSetup
 
 
@@ -102,7 +102,7 @@ def test_an_env_without_model_points_to_setup(tmp_path, capsys):
         assert code != 0
         message = capsys.readouterr().err
     assert "FrozenLake-v1" in message and "--setup module:function" in message
-    assert "examples.setups:frozenlake4x4" in message
+    assert "safe_shield.experiments.toy_text:frozenlake4x4" in message
     assert not (tmp_path / "summary.csv").exists()
 
 
@@ -172,7 +172,8 @@ def test_alwayssafe_time_is_estimated_and_a_long_one_said_up_front(caplog):
     assert alwayssafe_estimate(2, 1, 2, 1000)[0] == 2 * (1 + 11)
     sys.path.insert(0, str(ROOT))
     try:
-        lake, taxi = load_problem(setup=LAKE), load_problem(setup="examples.setups:taxi")
+        lake = load_problem(setup=LAKE)
+        taxi = load_problem(setup="safe_shield.experiments.toy_text:taxi")
     finally:
         sys.path.remove(str(ROOT))
     with caplog.at_level(logging.WARNING, logger="safe_shield"):
@@ -201,9 +202,10 @@ def test_reproduce_runs_the_paper_agents_on_a_setup_with_its_cmdp(tmp_path, caps
 
 
 def test_reproduce_refuses_a_setup_without_its_cmdp(user_dir, capsys):
-    with pytest.raises(SetupError, match="safe-shield compare --setup"):
-        main(["reproduce", "--setup", "my_lake_setups:lake_without_model", "--episodes", "2",
-              "--out", "r", "--no-progress"])
+    assert main(["reproduce", "--setup", "my_lake_setups:lake_without_model", "--episodes", "2",
+                 "--out", "r", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "safe-shield compare --setup" in err[0]
     with pytest.raises(SystemExit) as info:
         main(["reproduce", "--setup", LAKE])
     assert info.value.code == 2 and "--episodes" in capsys.readouterr().err
@@ -216,7 +218,7 @@ def test_reproduce_refuses_a_setup_without_its_cmdp(user_dir, capsys):
 
 def _taxi(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
-    from examples.setups import taxi_cost, taxi_position_phi
+    from safe_shield.experiments.toy_text import taxi_cost, taxi_position_phi
 
     env = gym.make("Taxi-v4", max_episode_steps=20)
     return env, TabularCMDP.from_env(env, taxi_cost(env), cost_bound=0.5), taxi_position_phi(env)

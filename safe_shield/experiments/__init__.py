@@ -12,7 +12,8 @@
   env or user setup it runs on) and :mod:`.configurations` (its configurations and their
   result files), training through :mod:`safe_shield.integrations.sb3`;
 - :mod:`.user_setup`: a user's own problem (:class:`UserSetup`, :func:`load_setup`), which both
-  commands take as ``--setup module:function``;
+  commands take as ``--setup module:function``; :mod:`.toy_text`: the shipped setups of
+  gymnasium's FrozenLake, CliffWalking and Taxi;
 - :mod:`.executors`: where jobs of both run (in-process, local process pool, Ray);
 - :mod:`.metrics` and :mod:`.results_csv`: the metrics and the CSV files of both;
   :mod:`.summary` and :mod:`.figure`: the reproduction's summary table and Figure 3;

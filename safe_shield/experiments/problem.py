@@ -92,8 +92,8 @@ def load_problem(env_id: str | None = None, setup: str | None = None,
             f"{env_id} declares {missing}: the shield needs the abstract model, and the exact "
             "evaluation the CMDP. Write a setup function returning a UserSetup(name, env, "
             "model, cmdp=None) and pass --setup module:function (run_compare(setup=...)); "
-            "examples/setups.py has FrozenLake and Taxi, e.g. --setup "
-            "examples.setups:frozenlake4x4")
+            "safe_shield/experiments/toy_text.py has FrozenLake and Taxi, e.g. --setup "
+            "safe_shield.experiments.toy_text:frozenlake4x4")
     return Problem(env_id, env, declare(), cmdp)
 
 

@@ -2,7 +2,7 @@
 
 A *setup function* takes keyword arguments with defaults and returns a :class:`UserSetup`;
 ``load_setup("package.module:function", **kwargs)`` imports it, calls it and returns the
-checked result (``examples/setups.py`` holds three such functions).
+checked result (``safe_shield/experiments/toy_text.py`` holds three such functions).
 
 A :class:`UserSetup` is checked when it is built. With the true CMDP it also checks that the
 abstract model is exact on every non-terminal ground state (docs/design.md §5.1):
@@ -217,7 +217,7 @@ class UserSetup:
 
 
 def _parse(spec: object) -> tuple[str, str]:
-    example = "expected 'module:function', e.g. 'examples.setups:frozenlake8x8'"
+    example = "expected 'module:function', e.g. 'safe_shield.experiments.toy_text:frozenlake8x8'"
     if not isinstance(spec, str):
         raise SetupError(f"setup spec must be a string, got {spec!r}; {example}")
     module, sep, function = spec.partition(":")

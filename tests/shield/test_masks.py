@@ -16,10 +16,10 @@ from hypothesis import strategies as st
 from models import SCALES, SLACK, confidence_around, instances
 from shield_cases import TableProvider, factored, play, random_table
 
-from examples.setups import cliffwalking, frozenlake4x4
 from safe_shield import AbstractSafetyModel, worst_case_cost
 from safe_shield.confidence import ConfidenceSet
 from safe_shield.evaluation import evaluate
+from safe_shield.experiments.toy_text import cliffwalking, frozenlake4x4
 from safe_shield.shield import SafeWrapper
 from safe_shield.shield.masks import SETS_REFRESH, certified_action_sets, project
 

@@ -1,4 +1,6 @@
-"""User setups for gymnasium's FrozenLake-v1 and Taxi-v4, for ``load_setup("module:function")``.
+"""Setups of gymnasium's toy-text envs (FrozenLake-v1, CliffWalking-v1, Taxi-v4), shipped with
+the package so that ``--setup safe_shield.experiments.toy_text:frozenlake8x8`` works from any
+folder; each is a function for ``load_setup("module:function")``, as a user's own would be.
 
 Neither env reports a cost, so each setup states one, builds the true CMDP from the env's
 toy-text table with :meth:`TabularCMDP.from_env` and chooses an abstraction φ coarser than the
@@ -6,7 +8,7 @@ identity that :meth:`AbstractSafetyModel.from_cmdp` accepts (cost-model-irreleva
 Def. 3.1, docs/design.md §5.1):
 
     >>> from safe_shield.experiments.user_setup import load_setup
-    >>> setup = load_setup("examples.setups:frozenlake4x4", horizon=10)
+    >>> setup = load_setup("safe_shield.experiments.toy_text:frozenlake4x4", horizon=10)
     >>> setup.model.n_states, setup.model.n_abstract, setup.cost_bound
     (16, 12, 0.05)
 
