@@ -150,7 +150,10 @@ def test_an_out_folder_of_another_configuration_is_one_line_and_exit_two(
     common = ["compare", "--env", "AlwaysSafe/Simple-v0", "--agents", "alwayssafe", "--seeds",
               "1", "--out", str(out), "--no-progress"]
     assert main([*common, "--episodes", "2"]) == 0
-    capsys.readouterr()
+    # Without the bar, one line per finished configuration (shielded and unshielded here).
+    finished = [line for line in capsys.readouterr().err.splitlines()
+                if line.startswith("finished ")]
+    assert len(finished) == 2 and all("violations, final value" in line for line in finished)
     assert main([*common, "--episodes", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "another configuration" in err[0]

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -245,6 +246,11 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
             write_result(config.result_path(out), config, run)
         finished[pending[index]] = run
         write_compare([finished[i] for i in sorted(finished)], out, episodes=False)
+        if not progress:  # the bar says how far the run is; without it, one line each
+            violations = "-" if run.violations is None else run.violations
+            print(f"finished {config.result_path(out).stem} ({len(finished)}/{len(configs)}): "
+                  f"{violations} violations, final value {run.final_value:.4g}",
+                  file=sys.stderr, flush=True)
 
     # Absolute path: a Ray worker's working directory is not the driver's.
     job = functools.partial(_job, out_dir=out.resolve())
