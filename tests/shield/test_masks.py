@@ -212,15 +212,18 @@ def test_action_masks_are_the_current_cell_of_the_sets() -> None:
 
 def test_sets_are_refreshed_as_the_data_grows() -> None:
     """A masked episode reuses the last sets until the transitions seen have grown by
-    SETS_REFRESH since they were certified."""
+    SETS_REFRESH since they were certified; every episode's exact cost stays <= ĉ."""
     env, model = factored()
     provider = TableProvider(random_table(np.random.default_rng(0),
                                           (model.horizon, model.n_states, model.n_actions)))
     wrapper = SafeWrapper(env, model, provider, masking=True, seed=0)
     last_seen, last_sets, refreshes = None, None, 0
+    cmdp = env.unwrapped.cmdp
     for _ in range(40):
         seen = int(wrapper.counts.visits.sum())
         play(wrapper, provider.act, 1, seed=None)
+        # Factored's φ merges states: Ξ is learned, and the true model must be inside it.
+        assert wrapper.episode_plan.expected(cmdp)[0] <= model.cost_bound + SLACK
         sets = wrapper.episode_plan.action_sets.allowed  # the same array until refreshed
         due = last_seen is None or seen > SETS_REFRESH * last_seen
         assert (sets is not last_sets) == due
