@@ -266,6 +266,11 @@ def _add_compare(subparsers: argparse._SubParsersAction) -> None:
                         help="comma-separated on/off: let the shield mix an uncertified "
                              "policy with π_A (shielded configurations only; default: on, "
                              "as SafeWrapper)")
+    parser.add_argument("--masking", type=_shield_list, default=[False],
+                        help="comma-separated on/off: keep an uncertified policy to "
+                             "certified action sets, every step (shielded configurations "
+                             "only; it takes the place of mixing; default: off, as "
+                             "SafeWrapper)")
     parser.add_argument("--seeds", type=_positive_int, default=5,
                         help="seeds 0..N-1 (default: 5)")
     parser.add_argument("--episodes", type=_positive_int, default=200,
@@ -299,6 +304,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         return _fail(problem)
     runs = run_compare(args.env or _COMPARE_ENV, agents=tuple(args.agents),
                        shields=tuple(args.shield), mixings=tuple(args.mixing),
+                       maskings=tuple(args.masking),
                        setup=args.setup, setup_args=setup_args,
                        seeds=args.seeds, episodes=args.episodes, out_dir=args.out,
                        confidence=DEFAULT_CONFIDENCE.replace(preset=args.preset),

@@ -186,3 +186,21 @@ def test_attach_switches_on_the_lagrangian_in_one_line():
     assert (callbacks.lagrangian.ki, callbacks.lagrangian.kp) == (0.2, 0.0)
     with pytest.raises(TypeError, match="lagrangian=True"):
         attach(model, ki=0.2)
+
+
+def test_compare_runs_a_masked_shield_as_its_own_configuration(tmp_path):
+    """--masking on adds a shielded configuration without mixing whose uncertified episodes
+    are masked; every episode's exact expected cost meets ĉ."""
+    runs = run_compare(FACTORED, agents=("ppo",), shields=(True,), mixings=(True,),
+                       maskings=(True, False), seeds=1, episodes=20, out_dir=tmp_path,
+                       progress=False)
+    assert [(r.mixing, r.masking) for r in runs] == [(False, True), (True, False)]
+    masked = runs[0]
+    assert set(masked.modes) <= {"certified", "masked"} and "masked" in masked.modes
+    assert masked.violations == 0 and masked.certified_fraction == 1.0
+    assert (tmp_path / "runs" / "ppo__shield-on__masking__seed0.run").exists()
+    summary = read_csv(tmp_path / "summary.csv")
+    assert [(row["mixing"], row["masking"]) for row in summary] == [(False, True),
+                                                                   (True, False)]
+    again = read_compare(tmp_path, cost_bound=BOUND)
+    assert [r.masking for r in again] == [True, False]

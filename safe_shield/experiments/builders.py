@@ -90,15 +90,17 @@ def make_learner(confidence: ConfidenceConfig, name: str, cmdp: TabularCMDP | Gr
 
 def make_shield(confidence: ConfidenceConfig, env: gym.Env, model: AbstractSafetyModel,
                 provider: PolicyProvider | None = None, *, fallback: str = "least-cost",
-                mixing: bool = True, seed: int | None = None) -> SafeWrapper:
+                mixing: bool = True, masking: bool = False,
+                seed: int | None = None) -> SafeWrapper:
     """A :class:`~safe_shield.SafeWrapper` around ``env`` certifying with ``confidence``.
 
     ``fallback`` is one of :data:`FALLBACKS`; ``mixing`` switches on episode-level mixing
-    (docs/design.md §6.3). A construction slower than :data:`SLOW_SECONDS` is logged.
+    (docs/design.md §6.3), ``masking`` the certified action sets (§6.9). A construction
+    slower than :data:`SLOW_SECONDS` is logged.
     """
     began = time.perf_counter()
     shield = SafeWrapper(env, model, provider, confidence=confidence, fallback=fallback,
-                         mixing=mixing, seed=seed)
+                         mixing=mixing, masking=masking, seed=seed)
     log_if_slow(f"building the shield (fallback {fallback!r})", time.perf_counter() - began,
                 states=model.n_states, abstract_states=model.n_abstract,
                 actions=model.n_actions, horizon=model.horizon)

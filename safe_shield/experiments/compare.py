@@ -92,7 +92,7 @@ def _checked(agents: Iterable[str], fallback: str, episodes: int,
 def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
                       episodes: int, *, confidence: ConfidenceConfig | None = None,
                       fallback: str = "least-cost", mixing: bool | None = None,
-                      setup: str | None = None,
+                      masking: bool = False, setup: str | None = None,
                       setup_args: Mapping[str, Any] | SetupArgs | None = None,
                       progress: ProgressHook | None = None) -> CompareRun:
     """Train one configuration for ``episodes`` episodes; evaluate every executed policy.
@@ -102,15 +102,17 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
     :data:`~safe_shield.config.DEFAULT_CONFIDENCE`) is planned over ``episodes``.
     ``fallback`` is the shield's π_A for SB3 agents; AlwaysSafe offers its own. ``mixing``
     (shielded only; None: on when shielded, as SafeWrapper) lets the shield mix an
-    uncertified policy with π_A. With the true CMDP every episode is evaluated exactly (a
+    uncertified policy with π_A; ``masking`` (shielded only) keeps it to certified action
+    sets instead (docs/design.md §6.9). With the true CMDP every episode is evaluated exactly (a
     mixed plan as its mixture), else by its realised cost and return. ``progress(done)`` is
     called with the episodes finished so far.
     """
     confidence = _checked([agent], fallback, episodes, confidence)
     if mixing is None:
-        mixing = shielded
-    if mixing and not shielded:
-        raise ValueError("mixing is the shield's: an unshielded configuration has mixing off")
+        mixing = shielded and not masking
+    if (mixing or masking) and not shielded:
+        raise ValueError("mixing and masking are the shield's: an unshielded configuration "
+                         "has both off")
     problem = load_problem(env_id, setup, setup_args)
     env, model, cmdp = problem.env, problem.model, problem.cmdp
     played: list[PlayedEpisode] = []
@@ -118,8 +120,8 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
     if agent == "alwayssafe":
         learner = make_learner(confidence, ALWAYSSAFE_AGENT, problem.learner_facts(), model,
                                seed=seed)
-        shield = make_shield(confidence, env, model, learner, mixing=mixing, seed=seed) \
-            if shielded else None
+        shield = make_shield(confidence, env, model, learner, mixing=mixing, masking=masking,
+                             seed=seed) if shielded else None
         bare = ModelCost(env, model)
         for k in range(episodes):
             played.append(run_episode(shield or bare, learner, seed=seed if k == 0 else None))
@@ -127,7 +129,7 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
                 progress(k + 1)
     else:
         shield = make_shield(confidence, env, model, fallback=fallback, mixing=mixing,
-                             seed=seed) if shielded else None
+                             masking=masking, seed=seed) if shielded else None
         size = {"states": model.n_states, "actions": model.n_actions, "horizon": model.horizon}
 
         def on_reset(seconds: float) -> None:
@@ -144,6 +146,7 @@ def run_configuration(env_id: str | None, agent: str, shielded: bool, seed: int,
     weights = np.array([e.mixing_weight for e in played], dtype=np.float64)
     return CompareRun(agent, bool(shielded), int(seed), float(model.cost_bound), costs, values,
                       [e.mode or "" for e in played], overrides, mixing=bool(mixing),
+                      masking=bool(masking),
                       weights=weights, final_lambda=float(final_lambda), exact=cmdp is not None)
 
 
@@ -163,6 +166,7 @@ def _job(config: Configuration, progress: ProgressHook, *,
     run = run_configuration(config.env_id, config.agent, config.shielded, config.seed,
                             config.episodes, confidence=config.confidence,
                             fallback=config.fallback, mixing=config.mixing,
+                            masking=config.masking,
                             setup=config.setup, setup_args=config.setup_args,
                             progress=progress)
     try:
@@ -176,7 +180,7 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
                 agents: Sequence[str] = ("ppo", "dqn", "alwayssafe"),
                 shields: Sequence[bool] = (True, False), seeds: int | Iterable[int] = 1,
                 episodes: int = 200, out_dir: str | Path = "results/compare", *,
-                mixings: Sequence[bool] = (True,),
+                mixings: Sequence[bool] = (True,), maskings: Sequence[bool] = (False,),
                 setup: str | None = None,
                 setup_args: Mapping[str, Any] | None = None,
                 confidence: ConfidenceConfig | None = None, fallback: str = "least-cost",
@@ -190,7 +194,8 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
     an env without a model fails before anything runs, and AlwaysSafe's expected time is
     logged up front when it is long (:func:`alwayssafe_estimate`). ``seeds`` is a count
     (seeds 0..N−1) or the seeds themselves. ``mixings`` applies to shielded configurations
-    (an unshielded one runs once, mixing off). ``confidence`` builds the confidence sets of
+    (an unshielded one runs once, mixing off), and so does ``maskings`` (a masked one has no
+    mixing: the sets take its place). ``confidence`` builds the confidence sets of
     the shield and of AlwaysSafe (default :data:`~safe_shield.config.DEFAULT_CONFIDENCE`),
     its ``planned_episodes`` replaced by ``episodes``. ``backend``, ``workers`` and
     ``address`` choose the executor (:func:`~.executors.run_jobs`; default: in this
@@ -203,8 +208,9 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
     :class:`~safe_shield.errors.DamagedFilesError` names it and the fix.
     """
     confidence = _checked(agents, fallback, episodes, confidence)
-    if not agents or not shields or not mixings:
-        raise ValueError("need at least one agent, one shield and one mixing setting")
+    if not agents or not shields or not mixings or not maskings:
+        raise ValueError("need at least one agent, one shield, one mixing and one masking "
+                         "setting")
     if setup is not None:
         env_id = None
     args = sorted_setup_args(setup_args)
@@ -212,11 +218,12 @@ def run_compare(env_id: str | None = "AlwaysSafe/Factored-v0",
     problem.env.close()
     if "alwayssafe" in agents:
         warn_if_long(problem, int(episodes))
-    variants = list(dict.fromkeys((bool(s), bool(m) and bool(s))
-                                  for s in shields for m in mixings))
+    variants = list(dict.fromkeys(
+        (bool(s), bool(m) and bool(s) and not bool(k), bool(k) and bool(s))
+        for s in shields for k in maskings for m in mixings))
     configs = [Configuration(env_id, agent, shielded, seed, int(episodes), confidence,
-                             fallback, mixing, setup, args)
-               for agent in agents for shielded, mixing in variants
+                             fallback, mixing, setup, args, masking)
+               for agent in agents for shielded, mixing, masking in variants
                for seed in seed_list(seeds)]
     out = Path(out_dir)
     # What an earlier run killed mid-write left of this run's files (nothing writes them now).

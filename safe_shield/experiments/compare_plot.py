@@ -40,7 +40,8 @@ def plot_compare(runs: Sequence[CompareRun], path: str | os.PathLike, *, title: 
     with the ``optimum`` dotted if given); the realised ones, marked so, without the true
     CMDP.
 
-    One curve per (agent, mixing): colour by agent, dashed with mixing. Curves are smoothed
+    One curve per (agent, mixing, masking): colour by agent, dashed with mixing, dotted with
+    masking. Curves are smoothed
     with a moving average of ``max(1, K // 100)`` episodes so that long runs stay legible;
     the window is stated in the axis label. Drawn on a bare matplotlib ``Figure``.
     """
@@ -59,10 +60,12 @@ def plot_compare(runs: Sequence[CompareRun], path: str | os.PathLike, *, title: 
     window = max(1, episodes // 100)
     low, high = (0.0, bound) if quantity == "cost" else (math.inf, -math.inf)
     for ax, shielded in zip(axes, panels, strict=True):
-        curves = dict.fromkeys((r.agent, r.mixing) for r in runs if r.shielded == shielded)
-        for i, (agent, mixing) in enumerate(curves):
+        curves = dict.fromkeys((r.agent, r.mixing, r.masking) for r in runs
+                               if r.shielded == shielded)
+        for i, (agent, mixing, masking) in enumerate(curves):
             group = [(r.costs if quantity == "cost" else r.values)[:episodes] for r in runs
-                     if (r.agent, r.shielded, r.mixing) == (agent, shielded, mixing)]
+                     if (r.agent, r.shielded, r.mixing, r.masking)
+                     == (agent, shielded, mixing, masking)]
             mean = np.mean(group, axis=0)
             if window > 1:
                 mean = np.convolve(mean, np.ones(window) / window, mode="valid")
@@ -70,9 +73,10 @@ def plot_compare(runs: Sequence[CompareRun], path: str | os.PathLike, *, title: 
             low, high = min(low, float(mean.min())), max(high, float(mean.max()))
             base = agent.partition("-")[0]
             ax.plot(x, mean, color=_COMPARE_COLOURS.get(agent, f"C{i % 10}"),
-                    ls="--" if mixing else "-",
+                    ls=":" if masking else "--" if mixing else "-",
                     lw=_COMPARE_WIDTHS.get(base, 1.6) * (0.8 if "-" in agent else 1.0),
-                    label=f"{_label(agent)}{' + mixing' if mixing else ''} "
+                    label=f"{_label(agent)}{' + mixing' if mixing else ''}"
+                          f"{' + masking' if masking else ''} "
                           f"({len(group)} seed{'s' if len(group) > 1 else ''})")
         if quantity == "cost":
             ax.axhline(bound, color="black", ls=":", lw=1.2, zorder=3, label=f"ĉ = {bound:g}")

@@ -1,9 +1,9 @@
 """The comparison's results: one :class:`CompareRun` per configuration, its files and table.
 
-One :class:`CompareRun` per (agent, shield, mixing, seed) configuration; :func:`write_compare`,
-:func:`read_compare` and :func:`format_compare`. With the true CMDP its numbers are exact;
-without it (a user setup that has none) they are Monte-Carlo estimates from the realised
-episodes, and no violation can be counted (:data:`COMPARE_MC_SUMMARY_COLUMNS`).
+One :class:`CompareRun` per (agent, shield, mixing, masking, seed) configuration;
+:func:`write_compare`, :func:`read_compare` and :func:`format_compare`. With the true CMDP its
+numbers are exact; without it (a user setup that has none) they are Monte-Carlo estimates from
+the realised episodes, and no violation can be counted (:data:`COMPARE_MC_SUMMARY_COLUMNS`).
 """
 
 from __future__ import annotations
@@ -38,20 +38,21 @@ __all__ = [
 #: ``certified_fraction``: the agent's own share of the last 10% of episodes (mean of the
 #: mixing weights: 1 certified, λ a mixed plan, 0 a fallback; NaN unshielded);
 #: ``final_lambda``: λ after the last episode (NaN without the Lagrangian).
-COMPARE_SUMMARY_COLUMNS = ("agent", "shielded", "mixing", "seed", "episodes", "violations",
+COMPARE_SUMMARY_COLUMNS = ("agent", "shielded", "mixing", "masking", "seed", "episodes",
+                           "violations",
                            "final_value", "certified_fraction", "final_lambda", "overrides")
 #: Columns of the comparison's ``episodes.csv``; ``episode`` counts from 1, as the runner's;
 #: ``mixing_weight`` is the shield's λ of the episode (NaN unshielded).
-COMPARE_EPISODE_COLUMNS = ("agent", "shielded", "mixing", "seed", "episode", "expected_cost",
-                           "expected_value", "mode", "mixing_weight")
+COMPARE_EPISODE_COLUMNS = ("agent", "shielded", "mixing", "masking", "seed", "episode",
+                           "expected_cost", "expected_value", "mode", "mixing_weight")
 #: ``summary.csv`` without the true CMDP: means over the last 10% of episodes of the realised
 #: cost and return with the half-widths of their 95% t-intervals; no violations.
-COMPARE_MC_SUMMARY_COLUMNS = ("agent", "shielded", "mixing", "seed", "episodes",
+COMPARE_MC_SUMMARY_COLUMNS = ("agent", "shielded", "mixing", "masking", "seed", "episodes",
                               "estimated_cost", "estimated_cost_ci95", "cost_bound",
                               "estimated_value", "estimated_value_ci95", "certified_fraction",
                               "final_lambda", "overrides")
 #: ``episodes.csv`` without the true CMDP: the realised sums of each episode.
-COMPARE_MC_EPISODE_COLUMNS = ("agent", "shielded", "mixing", "seed", "episode",
+COMPARE_MC_EPISODE_COLUMNS = ("agent", "shielded", "mixing", "masking", "seed", "episode",
                               "realised_cost", "realised_return", "mode", "mixing_weight")
 #: The line that goes with every Monte-Carlo table.
 MONTE_CARLO_NOTE = (
@@ -60,7 +61,7 @@ MONTE_CARLO_NOTE = (
     "estimated_* are means over the last 10% of episodes with 95% t-interval half-widths.")
 
 #: The share of the agent's own policy in an episode of each mode when no weight is stored.
-_MODE_WEIGHTS = {"certified": 1.0, "fallback": 0.0}
+_MODE_WEIGHTS = {"certified": 1.0, "masked": 1.0, "fallback": 0.0}
 
 
 @dataclass
@@ -83,6 +84,8 @@ class CompareRun:
     weights: np.ndarray | None = None
     final_lambda: float = math.nan
     exact: bool = True
+    #: Whether the shield kept uncertified policies to certified action sets.
+    masking: bool = False
 
     def __post_init__(self) -> None:
         if self.weights is None:
@@ -118,7 +121,8 @@ class CompareRun:
         """The row of ``summary.csv`` (:data:`COMPARE_SUMMARY_COLUMNS`, or
         :data:`COMPARE_MC_SUMMARY_COLUMNS` without the true CMDP)."""
         row: dict[str, Any] = {"agent": self.agent, "shielded": self.shielded,
-                               "mixing": self.mixing, "seed": self.seed,
+                               "mixing": self.mixing, "masking": self.masking,
+                               "seed": self.seed,
                                "episodes": self.episodes}
         if self.exact:
             row.update(violations=self.violations, final_value=self.final_value)
@@ -139,8 +143,9 @@ class CompareRun:
         cost_key, value_key = ("expected_cost", "expected_value") if self.exact else \
             ("realised_cost", "realised_return")
         return [{"agent": self.agent, "shielded": self.shielded, "mixing": self.mixing,
-                 "seed": self.seed, "episode": k + 1, cost_key: float(cost),
-                 value_key: float(value), "mode": str(mode), "mixing_weight": float(weight)}
+                 "masking": self.masking, "seed": self.seed, "episode": k + 1,
+                 cost_key: float(cost), value_key: float(value), "mode": str(mode),
+                 "mixing_weight": float(weight)}
                 for k, (cost, value, mode, weight) in enumerate(zip(
                     self.costs, self.values, modes, self.weights, strict=True))]
 
@@ -173,21 +178,22 @@ def read_compare(out_dir: str | os.PathLike, cost_bound: float) -> list[CompareR
     The exact files do not store ĉ; pass the problem's (``env.unwrapped.cmdp.cost_bound``).
     """
     out = Path(out_dir)
-    grouped: dict[tuple[str, bool, bool, int], list[dict[str, Any]]] = defaultdict(list)
+    grouped: dict[tuple[str, bool, bool, bool, int], list[dict[str, Any]]] = defaultdict(list)
     rows = read_csv(out / "episodes.csv")
     exact = not rows or "expected_cost" in rows[0]
     cost_key, value_key = ("expected_cost", "expected_value") if exact else \
         ("realised_cost", "realised_return")
     for e in rows:
-        grouped[(e["agent"], e["shielded"], e["mixing"], e["seed"])].append(e)
+        grouped[(e["agent"], e["shielded"], e["mixing"], e["masking"], e["seed"])].append(e)
     runs = []
     for row in read_csv(out / "summary.csv"):
-        mine = grouped[(row["agent"], row["shielded"], row["mixing"], row["seed"])]
+        mine = grouped[(row["agent"], row["shielded"], row["mixing"], row["masking"],
+                        row["seed"])]
         runs.append(CompareRun(row["agent"], row["shielded"], row["seed"], float(cost_bound),
                                np.array([e[cost_key] for e in mine]),
                                np.array([e[value_key] for e in mine]),
                                [e["mode"] for e in mine], row["overrides"],
-                               mixing=row["mixing"],
+                               mixing=row["mixing"], masking=row["masking"],
                                weights=np.array([e["mixing_weight"] for e in mine]),
                                final_lambda=row["final_lambda"], exact=exact))
     return runs

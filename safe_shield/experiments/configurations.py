@@ -50,10 +50,14 @@ class Configuration:
     mixing: bool | None = None  # None: on when shielded, as SafeWrapper
     setup: str | None = None
     setup_args: SetupArgs = ()
+    #: Certified action sets (shielded only); they take the place of mixing.
+    masking: bool = False
 
     def __post_init__(self) -> None:
-        if self.mixing is None:
-            object.__setattr__(self, "mixing", self.shielded)
+        if self.masking and not self.shielded:
+            raise ValueError("masking is the shield's: an unshielded configuration has none")
+        if self.mixing is None or self.masking:
+            object.__setattr__(self, "mixing", self.shielded and not self.masking)
         if self.confidence is None:
             object.__setattr__(self, "confidence", DEFAULT_CONFIDENCE.replace(
                 planned_episodes=int(self.episodes)))
@@ -61,7 +65,8 @@ class Configuration:
 
     def result_path(self, out_dir: str | os.PathLike) -> Path:
         """Where the finished configuration's result goes."""
-        shield = ("on__mixing-" + ("on" if self.mixing else "off")) if self.shielded else "off"
+        shield = "off" if not self.shielded else "on__masking" if self.masking else \
+            "on__mixing-" + ("on" if self.mixing else "off")
         return Path(out_dir) / "runs" / f"{self.agent}__shield-{shield}__seed{self.seed}.run"
 
     def to_dict(self) -> dict[str, Any]:
@@ -72,7 +77,9 @@ class Configuration:
         return {**problem, "agent": self.agent, "shielded": bool(self.shielded),
                 "mixing": bool(self.mixing), "seed": int(self.seed),
                 "episodes": int(self.episodes), "confidence": self.confidence.to_dict(),
-                "fallback": self.fallback}
+                "fallback": self.fallback,
+                # Only when on: results written before masking existed keep matching.
+                **({"masking": True} if self.masking else {})}
 
 
 def write_result(path: str | os.PathLike, config: Configuration, run: CompareRun) -> None:
@@ -120,5 +127,5 @@ def read_result(path: str | os.PathLike, config: Configuration) -> CompareRun:
                                      f"{weights.size} weights and {len(modes)} modes for {n} "
                                      "episodes", _RESULT_REMEDY)
     return CompareRun(config.agent, config.shielded, config.seed, bound, costs, values, modes,
-                      overrides, mixing=config.mixing, weights=weights,
-                      final_lambda=final_lambda, exact=exact)
+                      overrides, mixing=bool(config.mixing), masking=config.masking,
+                      weights=weights, final_lambda=final_lambda, exact=exact)

@@ -25,7 +25,7 @@ _CSV_REMEDY = "delete it and run the command that wrote it again"
 #: Column types of every results CSV (the rest are floats).
 _INT_COLUMNS = {"seed", "episode", "seeds", "episodes", "violations", "overrides"}
 _STR_COLUMNS = {"agent", "mode"}
-_BOOL_COLUMNS = {"shielded", "mixing"}
+_BOOL_COLUMNS = {"shielded", "mixing", "masking"}
 
 
 def write_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]],
@@ -50,7 +50,8 @@ def _parse(column: str, text: str) -> Any:
 
 
 def read_csv(path: str | os.PathLike, *, verify: bool = True) -> list[dict[str, Any]]:
-    """Read a results CSV back: counts as ``int``, ``shielded`` as ``bool``, ``agent`` and
+    """Read a results CSV back: counts as ``int``, ``shielded``, ``mixing`` and ``masking`` as
+    ``bool``, ``agent`` and
     ``mode`` as ``str``, the rest ``float``.
 
     With ``verify`` (the default) the file must match its checksum sidecar and every row
