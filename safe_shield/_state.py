@@ -114,7 +114,7 @@ def checked(name: str, check: Any, *args: Any, **kwargs: Any) -> Any:
         raise InvalidStateError(name, str(error)) from None
 
 
-def rng_state(name: str, value: object, bit_generator: np.random.BitGenerator) -> dict:
+def rng_state(name: str, value: Any, bit_generator: np.random.BitGenerator) -> dict:
     """``value`` as a state for ``bit_generator``'s kind of generator: the same fields,
     each of the type the generator's own state has, accepted by a fresh generator of that
     kind and read back unchanged (numpy silently truncates a float or wraps some ints)."""
@@ -136,7 +136,7 @@ def rng_state(name: str, value: object, bit_generator: np.random.BitGenerator) -
     return value
 
 
-def _like(name: str, value: object, like: object) -> None:
+def _like(name: str, value: Any, like: object) -> None:
     """``value`` has the structure of ``like``: the same dict keys, ints where it has ints,
     strings where it has strings, arrays of its dtype and shape."""
     if isinstance(like, dict):
@@ -158,7 +158,7 @@ def _like(name: str, value: object, like: object) -> None:
                                       "version cannot check")
 
 
-def _equal(a: object, b: object) -> bool:
+def _equal(a: Any, b: Any) -> bool:
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(
             _equal(a[k], b[k]) for k in a)

@@ -243,7 +243,7 @@ class AbstractSafetyModel:
             rep_rows = (rep_of[:, None] * n_a + np.arange(n_a)).ravel()
             delta = abs(sums - sums[rep_rows]).tocoo()
             wrong = delta.data > atol
-            first = None
+            first: tuple[int, ...] | None = None
             if wrong.any():
                 at = np.lexsort((delta.col[wrong], delta.row[wrong]))[0]
                 row, b = int(delta.row[wrong][at]), int(delta.col[wrong][at])

@@ -62,9 +62,10 @@ of the cost interval; unvisited pairs get the box [0, 1], reward r_max and cost 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
+import numpy.typing as npt
 from scipy.special import betaln, xlogy
 
 from ._validation import as_array, check_nonnegative
@@ -367,6 +368,8 @@ def _optimistic(r_k: np.ndarray, c_k: np.ndarray, n: np.ndarray, level_r: np.nda
     n_safe = np.where(visited, n, 1.0)
     _, r_up = _interval(r_k / n_safe, n, level_r, lower=False)
     c_low, _ = _interval(c_k / n_safe, n, level_c, upper=False)
+    # Only the ends asked for are None: r_up and c_low are arrays.
+    r_up, c_low = cast(np.ndarray, r_up), cast(np.ndarray, c_low)
     reward = np.where(visited, r_range[0] + (r_range[1] - r_range[0]) * r_up, r_range[1])
     cost = np.where(visited, c_range[0] + (c_range[1] - c_range[0]) * c_low, c_range[0])
     return np.minimum(reward, r_range[1]), np.maximum(cost, c_range[0])
@@ -384,7 +387,7 @@ class SupportBoxes(NamedTuple):
     cost: np.ndarray
 
 
-def kl_support_boxes(visits: object, entry_row: np.ndarray, entry_count: np.ndarray,
+def kl_support_boxes(visits: npt.ArrayLike, entry_row: np.ndarray, entry_count: np.ndarray,
                      reward_sum: object, cost_sum: object, *, n_states: int, delta: float,
                      reward_range: tuple[float, float] = (0.0, 1.0),
                      cost_range: tuple[float, float] = (0.0, 1.0)) -> SupportBoxes:

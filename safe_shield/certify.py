@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -131,11 +132,13 @@ def start_value(values: np.ndarray, initial: np.ndarray | None, blocks: np.ndarr
     start set ``starts`` (``docs/design.md §3.5``), or its worst ground state without one."""
     if initial is not None:
         return float(initial @ values)
+    # Without μ the caller gives φ and μ̄.
+    blocks, block_initial = cast(np.ndarray, blocks), cast(np.ndarray, block_initial)
     if starts is not None:
-        return starts.worst_value(values, blocks, block_initial)  # type: ignore[arg-type]
-    worst = np.full(block_initial.shape, -np.inf)  # type: ignore[union-attr]
+        return starts.worst_value(values, blocks, block_initial)
+    worst = np.full(block_initial.shape, -np.inf)
     np.maximum.at(worst, blocks, values)
-    return float(block_initial @ worst)  # type: ignore[operator]
+    return float(block_initial @ worst)
 
 
 def recursion_boxes(confidence_set: ConfidenceSet, model: AbstractSafetyModel,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 
 from ._validation import (
@@ -31,7 +32,7 @@ def _readonly(arr: np.ndarray) -> np.ndarray:
 
 
 def _sparse_transitions(transitions: sp.spmatrix,
-                        rewards: object) -> tuple[sp.csr_matrix, int, int]:
+                        rewards: npt.ArrayLike) -> tuple[sp.csr_matrix, int, int]:
     """A sparse (S·A, S) model validated and renormalised like a dense one: (P, S, A).
 
     A is read off ``rewards`` (S, A); each error names the offending (s, a, s') and value.
@@ -148,9 +149,9 @@ class TabularCMDP:
             if bad.any():
                 s = int(dead[np.argwhere(bad)[0][0]])
                 raise InvalidModelError(f"terminal state {s} is not absorbing: P[{s}, :, {s}] != 1")
-            for s in dead:
-                if np.any(r[s] != 0) or np.any(c[s] != 0):
-                    raise InvalidModelError(f"terminal state {s} must have zero reward and cost")
+            for t in dead:
+                if np.any(r[t] != 0) or np.any(c[t] != 0):
+                    raise InvalidModelError(f"terminal state {t} must have zero reward and cost")
         set_ = object.__setattr__
         set_(self, "_matrix", matrix)
         if p is not None:

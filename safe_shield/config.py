@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import Any
 
 __all__ = ["DEFAULT_CONFIDENCE", "ConfidenceConfig", "Preset"]
 
@@ -83,7 +84,7 @@ class ConfidenceConfig:
         object.__setattr__(self, "reward_range", _check_range("reward_range", self.reward_range))
         object.__setattr__(self, "cost_range", _check_range("cost_range", self.cost_range))
 
-    def replace(self, **changes: object) -> ConfidenceConfig:
+    def replace(self, **changes: Any) -> ConfidenceConfig:
         """A copy with ``changes`` applied (validated again)."""
         return replace(self, **changes)
 
@@ -97,8 +98,9 @@ class ConfidenceConfig:
     @classmethod
     def from_dict(cls, data: dict[str, object]) -> ConfidenceConfig:
         """Inverse of :meth:`to_dict`."""
-        ranges = {k: None if data.get(k) is None else tuple(data[k])  # type: ignore[arg-type]
-                  for k in ("reward_range", "cost_range")}
+        ranges: dict[str, Any] = {
+            k: None if data.get(k) is None else tuple(data[k])  # type: ignore[arg-type]
+            for k in ("reward_range", "cost_range")}
         return cls(preset=data["preset"], delta=data["delta"],  # type: ignore[arg-type]
                    planned_episodes=data["planned_episodes"], **ranges)  # type: ignore[arg-type]
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import math
 import os
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -310,7 +311,7 @@ class TransitionCounts:
         """Write the counts to ``path`` atomically: an .npz payload, sealed with its format
         version and checksum (``safe_shield._io``; a crash never leaves half a file)."""
         buffer = io.BytesIO()
-        np.savez(buffer, **self.state_dict())
+        np.savez(buffer, **self.state_dict())  # type: ignore[arg-type]  # stub: **kwds vs allow_pickle
         write_sealed(path, buffer.getvalue(), kind=_COUNTS_KIND, version=_COUNTS_VERSION)
 
     @classmethod
@@ -356,7 +357,7 @@ def _entries_matrix(rows: object, cols: object, values: object, n_s: int,
     return sp.csr_matrix((arrays[2], (arrays[0], arrays[1])), shape=(n_s * n_a, n_s))
 
 
-def count_entries(value: object, n_s: int,
+def count_entries(value: Any, n_s: int,
                   n_a: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``value`` ((S, A, S) array or (S·A, S) sparse matrix) as its nonzero (row, col,
     count) entries, each count a non-negative integer, or raise naming the entry."""

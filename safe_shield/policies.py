@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -126,8 +127,10 @@ def _plan(programs: _Programs, bound: float, *, tighten: bool, solver: str | Non
             raise ValueError("the DP planner solves the tightened LP4 only: pass tighten=True "
                              "or an LP solver ('highs', 'pyomo')")
         found = solve_lp4_tight_dp(confidence, model, initial, bound)
-        return PlannedPolicies(found.policy, found.abstract_table, found.abstract,
-                               found.value, bound, found.seconds)
+        # An LP4 solution carries π_A in both forms.
+        return PlannedPolicies(found.policy, cast(np.ndarray, found.abstract_table),
+                               cast(np.ndarray, found.abstract), found.value, bound,
+                               found.seconds)
     if tighten:
         raise ValueError("the tightened LP4 is solved by dynamic programming: solver='dp'")
     if reduce_one_to_one and is_one_to_one(model):

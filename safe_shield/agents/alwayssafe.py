@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 
@@ -36,7 +37,7 @@ class _AbstractionAgent(TabularAgent):
         model.check_bound()
         self.model, self.tighten = model, bool(tighten)
         if self.tighten:  # pinned in the agent's Ξ, as the shield pins them
-            self.known_terminal = model.terminal[model.phi]
+            self.known_terminal = cast(np.ndarray, model.terminal)[model.phi]
         self._abstract_table: np.ndarray | None = None
         #: Whether the start within a block is learned (no ``initial``, a start block of two
         #: ground states or more): the agent's own test then runs over :meth:`start_set`, and

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any
+from typing import Any, SupportsFloat
 
 import numpy as np
 
@@ -127,7 +127,7 @@ class TabularAgent(PolicyProvider, ABC):
         """Sample an action at time step ``t``."""
         return sample(self.action_distribution(observation, t), self.rng)
 
-    def observe(self, state: int, action: int, reward: float, cost: float, next_state: int,
+    def observe(self, state: int, action: int, reward: SupportsFloat, cost: float, next_state: int,
                 terminated: bool = False) -> None:
         """Record one transition (the executed action); an episode's first is its start."""
         if not self._started:

@@ -21,6 +21,7 @@ class OptCMDP(TabularAgent):
     """
 
     name = "OptCMDP"
+    initial: np.ndarray  # required: checked in __init__
 
     def __init__(self, n_states: int, n_actions: int, horizon: int, cost_bound: float, *,
                  solver: str = "dp", **kwargs) -> None:

@@ -24,6 +24,7 @@ asked for (:meth:`MixedModel.dense`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -53,7 +54,8 @@ DENSE_LIMIT = 1 << 16
 def _matrix(matrix: np.ndarray | sp.spmatrix) -> np.ndarray | sp.csr_matrix:
     """An (m, n) matrix, dense or scipy sparse, as a dense array when small, else as CSR."""
     if matrix.shape[0] * matrix.shape[1] <= DENSE_LIMIT:
-        dense = matrix.toarray() if sp.issparse(matrix) else matrix
+        # scipy has no stubs here, so issparse does not narrow the union.
+        dense = matrix.toarray() if sp.issparse(matrix) else matrix  # type: ignore[union-attr]
         return np.ascontiguousarray(dense, dtype=np.float64)
     return sp.csr_matrix(matrix, dtype=np.float64)
 
@@ -90,9 +92,9 @@ class Problem:
     # Derived (see __post_init__): the order-free part of every row as an (S·A, S) matrix
     # (None: zero), the sorted successors' columns, their blocks and their SparseBoxes.
     _base: np.ndarray | sp.csr_matrix | None = field(init=False, repr=False, default=None)
-    _signal: np.ndarray = field(init=False, repr=False, default=None)
-    _sorted: np.ndarray = field(init=False, repr=False, default=None)
-    _groups: np.ndarray = field(init=False, repr=False, default=None)
+    _signal: np.ndarray = field(init=False, repr=False)
+    _sorted: np.ndarray = field(init=False, repr=False)
+    _groups: np.ndarray | None = field(init=False, repr=False, default=None)
     _boxes: SparseBoxes | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
@@ -289,13 +291,15 @@ def greedy(problem: Problem, lam: float) -> Vertex:
             # fill's value.
             if last_v is None or not np.array_equal(v, last_v):
                 order = _best_first(_combine(v, w_primary), _combine(v, w_secondary), tol,
-                                    problem._groups, None if fill is None else fill.order)
+                                    cast(np.ndarray, problem._groups),  # set with the boxes
+                                    None if fill is None else fill.order)
                 if fill is None or not np.array_equal(order, fill.order):
                     fill = boxes.fill(order)
                 filled = fill.apply(v)
             last_v = v
+            filled = cast(np.ndarray, filled)  # set at the first step, kept while v is unchanged
             q = filled if q is None else q + filled
-            fills[t] = fill
+            cast(list, fills)[t] = fill  # a list when there are boxes
         elif q is None:
             q = np.zeros((n_s * n_a, 2))
         q = signal + q.reshape(n_s, n_a, 2)
@@ -320,12 +324,14 @@ def _start(problem: Problem, values: np.ndarray, w_primary: np.ndarray,
     """The start distribution: μ, or each block's mass on its best ground state."""
     if problem.initial is not None:
         return problem.initial
-    blocks = problem.start_blocks
+    # Without μ the caller gave the start blocks and their masses.
+    blocks = cast(np.ndarray, problem.start_blocks)
+    block_initial = cast(np.ndarray, problem.block_initial)
     order = _best_first(values @ w_primary, values @ w_secondary, tol, blocks)
     sorted_blocks = blocks[order]
     first = order[_first_of_group(sorted_blocks) == np.arange(order.size)]
     start = np.zeros(problem.n_states)
-    start[first] = problem.block_initial[blocks[first]]
+    start[first] = block_initial[blocks[first]]
     return start
 
 
@@ -375,8 +381,9 @@ class MixedModel:
         q = q + self.hi.fills[t].apply(v)
         if self.lo is not None:
             chosen = _rows(self.lo.actions[t], problem.n_actions)
-            lo_q = fixed[chosen] + self.lo.fills[t].apply(v)[chosen]
-            a = self.alpha[t][:, None]
+            # lo's fills and α are set with lo (a plan of the same problem).
+            lo_q = fixed[chosen] + cast(list, self.lo.fills)[t].apply(v)[chosen]
+            a = cast(np.ndarray, self.alpha)[t][:, None]
             q[chosen] = a * lo_q + (1.0 - a) * q[chosen]
         return q
 
@@ -411,8 +418,8 @@ class MixedModel:
             if self.lo is not None:
                 chosen = _rows(self.lo.actions[t], n_a)
                 lo_rows = fixed[chosen]
-                lo_rows[:, columns] += self.lo.fills[t].dense(chosen)
-                a = self.alpha[t][:, None]
+                lo_rows[:, columns] += cast(list, self.lo.fills)[t].dense(chosen)
+                a = cast(np.ndarray, self.alpha)[t][:, None]
                 model[t][chosen] = a * lo_rows + (1.0 - a) * model[t][chosen]
         return model.reshape(h, n_s, n_a, n_s)
 

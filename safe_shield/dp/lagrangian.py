@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
 
@@ -212,7 +213,7 @@ def _at_actions(n_actions: int, hi_actions: np.ndarray, hi_weight: np.ndarray | 
     first = np.arange(hi_actions.size) * n_actions
     flat[first + hi_actions.ravel()] = np.broadcast_to(hi_weight, hi_actions.shape).ravel()
     if lo_actions is not None:  # indices distinct within each assignment: += is exact
-        flat[first + lo_actions.ravel()] += np.ravel(lo_weight)
+        flat[first + lo_actions.ravel()] += np.ravel(cast(np.ndarray, lo_weight))  # given with lo
     return out
 
 
@@ -330,7 +331,7 @@ def solve_lp1_dp(cmdp: TabularCMDP, cost_bound: float | None = None) -> DPSoluti
 
 
 def _box_problem(reward: np.ndarray, cost: np.ndarray, horizon: int, box: ConfidenceSet,
-                 **start: np.ndarray | None) -> Problem:
+                 **start: Any) -> Problem:
     """A one-block fill over the boxes of ``box``: remaining mass 1 − Σ lower."""
     if box.table is not None and not box.table.tight:  # by support, one block
         return Problem(reward, cost, horizon, table=box.table, **start)
@@ -419,7 +420,7 @@ def solve_lp4_tight_dp(confidence: ConfidenceSet, model: AbstractSafetyModel,
     bound = model.cost_bound if cost_bound is None else check_cost_bound(cost_bound)
     phi = model.phi
     n_abstract = model.n_abstract
-    start: dict[str, np.ndarray | None]
+    start: dict[str, Any]  # Problem's start arguments
     if initial is None:
         start = {"start_blocks": phi, "block_initial": np.asarray(model.initial)}
     else:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -239,6 +240,7 @@ class SparseBoxes:
             entry_pair = np.searchsorted(pair_row * n_groups + pair_group,
                                          rows * n_groups + local[cols])
             count = np.bincount(entry_pair, minlength=pair_row.size)
+        count = cast(np.ndarray, count)  # given with entry_pair, else counted here
         most = np.zeros(n_rows, dtype=np.int64)
         np.maximum.at(most, pair_row, count)
         dense = most > MAX_EXPLICIT

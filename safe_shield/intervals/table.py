@@ -19,6 +19,7 @@ converts it to once (a :class:`~safe_shield.intervals.fill.SparseBoxes`, through
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 import scipy.sparse as sp
@@ -190,11 +191,22 @@ class BoxTable:
         order = np.lexsort((cols, rows))
         ones = np.ones(dead_rows.size)
 
+        @overload
+        def entries(values: np.ndarray, pins: np.ndarray) -> np.ndarray: ...
+        @overload
+        def entries(values: np.ndarray | None, pins: np.ndarray) -> np.ndarray | None: ...
         def entries(values: np.ndarray | None, pins: np.ndarray) -> np.ndarray | None:
             return None if values is None else np.concatenate([values[keep], pins])[order]
 
         pair_dead = np.isin(self.pair_row, dead_rows)
-        zero_dead = lambda arr: None if arr is None else np.where(pair_dead, 0.0, arr)  # noqa: E731
+
+        @overload
+        def zero_dead(arr: np.ndarray) -> np.ndarray: ...
+        @overload
+        def zero_dead(arr: np.ndarray | None) -> np.ndarray | None: ...
+        def zero_dead(arr: np.ndarray | None) -> np.ndarray | None:
+            return None if arr is None else np.where(pair_dead, 0.0, arr)
+
         return BoxTable(
             self.n_states, n_a, self.groups, 1, rows[order], cols[order],
             entries(self.entry_lower, ones), entries(self.entry_upper, ones),

@@ -6,6 +6,8 @@ Occupancies (paper §2.1, §3.3): ``y[t, s, a]`` state-action, ``x[t, s, a, s']`
 
 from __future__ import annotations
 
+from typing import Protocol, cast
+
 import numpy as np
 
 from ..tolerances import BOX_ATOL
@@ -27,6 +29,26 @@ __all__ = [
     "start_bounds",
     "transition_box",
 ]
+
+
+class _Blocks(Protocol):
+    """What C4 and C11 read of the occupancy blocks: :class:`Occupancies`, or a stand-in that
+    holds z alone (the one-to-one LP4)."""
+
+    @property
+    def horizon(self) -> int: ...
+
+    @property
+    def n_states(self) -> int: ...
+
+    @property
+    def n_actions(self) -> int: ...
+
+    @property
+    def y(self) -> VariableBlock: ...
+
+    @property
+    def z(self) -> VariableBlock | None: ...
 
 
 class Occupancies:
@@ -52,7 +74,7 @@ def reachable(initial_support: np.ndarray, support: np.ndarray, horizon: int) ->
     """
     live = np.zeros((horizon + 1, initial_support.size), dtype=bool)
     live[0] = initial_support
-    successors = support.any(axis=1)  # (N, N)
+    successors = cast(np.ndarray, support.any(axis=1))  # (N, N)
     for t in range(horizon):
         live[t + 1] = successors[live[t]].any(axis=0)
     return live
@@ -120,7 +142,7 @@ def flow_conservation(lp: LinearProgram, occ: Occupancies) -> None:
     )
 
 
-def initial_distribution(lp: LinearProgram, occ: Occupancies, initial: np.ndarray | None,
+def initial_distribution(lp: LinearProgram, occ: _Blocks, initial: np.ndarray | None,
                          phi: np.ndarray | None = None,
                          abstract_initial: np.ndarray | None = None) -> None:
     """C4: ``Σ_a y_0(s,a) = μ(s)``.
@@ -243,7 +265,7 @@ def abstraction_link(lp: LinearProgram, occ: Occupancies, phi: np.ndarray) -> No
     )
 
 
-def abstract_flow(lp: LinearProgram, occ: Occupancies, abstract_transitions: np.ndarray) -> None:
+def abstract_flow(lp: LinearProgram, occ: _Blocks, abstract_transitions: np.ndarray) -> None:
     """C11: ``Σ_a z_t(s̄,a) = Σ_{s̄°,a°} P̄(s̄|s̄°,a°) z_{t-1}(s̄°,a°)`` for t >= 1."""
     assert occ.z is not None
     h, n_a = occ.horizon, occ.n_actions

@@ -13,9 +13,10 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 
 from .solvers import SOLVERS, to_pyomo
@@ -110,8 +111,8 @@ class LinearProgram:
         rows: np.ndarray,
         cols: np.ndarray,
         vals: np.ndarray,
-        lower: np.ndarray,
-        upper: np.ndarray,
+        lower: npt.ArrayLike,
+        upper: npt.ArrayLike,
         index: np.ndarray,
         index_names: tuple[str, ...],
         description: str = "",
@@ -131,12 +132,12 @@ class LinearProgram:
         self.groups[name] = group
         return group
 
-    def with_bounds(self, name: str, *, lower: np.ndarray | None = None,
-                    upper: np.ndarray | None = None) -> LinearProgram:
+    def with_bounds(self, name: str, *, lower: npt.ArrayLike | None = None,
+                    upper: npt.ArrayLike | None = None) -> LinearProgram:
         """A copy in which group ``name`` has other row bounds; everything else is shared
         (re-solving at another cost bound need not rebuild the program)."""
         group = self.groups[name]
-        changed = {}
+        changed: dict[str, Any] = {}
         for key, given in (("lower", lower), ("upper", upper)):
             if given is not None:
                 values = np.asarray(given, dtype=np.float64).ravel()

@@ -12,6 +12,8 @@ Every function returns an unsolved :class:`LinearProgram`; call ``.solve(solver)
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from ..abstraction import AbstractSafetyModel
@@ -34,7 +36,7 @@ from .constraints import (
     start_bounds,
     transition_box,
 )
-from .formulation import LinearProgram
+from .formulation import LinearProgram, VariableBlock
 from .memory import check_fits
 
 __all__ = ["lp1", "lp2", "lp3", "lp4", "lp5"]
@@ -111,7 +113,7 @@ def lp3(cmdp: TabularCMDP, model: AbstractSafetyModel,
     lp, occ = _ground_flow("LP3", cmdp.horizon, cmdp.n_states, cmdp.n_actions, cmdp.initial,
                            model)
     transition_box(lp, "C5", occ, cmdp.transitions, lower=0.0, upper=0.0)
-    cost_bound(lp, "C9", occ.z, model.costs, bound)
+    cost_bound(lp, "C9", cast(VariableBlock, occ.z), model.costs, bound)  # z: with the model
     _abstract(lp, occ, model, cmdp.initial, flow=True)
     lp.add_objective(occ.y, cmdp.rewards)
     return lp
@@ -128,7 +130,7 @@ def lp4(confidence: ConfidenceSet, model: AbstractSafetyModel, initial: np.ndarr
     lp, occ = _ground_flow("LP4", model.horizon, confidence.n_states, confidence.n_actions,
                            initial, model)
     _boxes(lp, occ, confidence.lower, confidence.upper)
-    cost_bound(lp, "C9", occ.z, model.costs, bound)
+    cost_bound(lp, "C9", cast(VariableBlock, occ.z), model.costs, bound)  # z: with the model
     _abstract(lp, occ, model, initial, flow=True)
     if block_sums:
         known_block_sums(lp, occ, model.phi, model.transitions)

@@ -72,7 +72,7 @@ __all__ = [
 IPM_COLUMNS = 5000
 
 
-def highs_options(n_columns: int) -> dict[str, object]:
+def highs_options(n_columns: int) -> dict[str, str]:
     """HiGHS options for a program of ``n_columns`` variables (chosen by measurement)."""
     if n_columns > IPM_COLUMNS:
         return {"solver": "ipm", "run_crossover": "off"}
@@ -80,7 +80,7 @@ def highs_options(n_columns: int) -> dict[str, object]:
 
 
 #: The signals that stop a running HiGHS solve (their handlers run once it has returned).
-INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+INTERRUPT_SIGNALS: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)
 
 _time_limit: float | None = None
 
@@ -138,8 +138,12 @@ class Program(Protocol):
 
     name: str
     sense: str  # "max" or "min"
-    blocks: Mapping[str, Any]  # name -> VariableBlock (shape, offset)
-    groups: Mapping[str, Any]  # name -> ConstraintGroup (matrix, lower, upper, index, ...)
+
+    @property
+    def blocks(self) -> Mapping[str, Any]: ...  # name -> VariableBlock (shape, offset)
+
+    @property
+    def groups(self) -> Mapping[str, Any]: ...  # name -> ConstraintGroup (matrix, bounds, ...)
 
     @property
     def n_columns(self) -> int: ...
@@ -213,12 +217,12 @@ def _signals_to_interrupt() -> Iterator[list[int] | None]:
             signal.raise_signal(signum)  # runs the restored handler now
 
 
-def _stop_when(h: object, received: list[int]) -> None:
+def _stop_when(h: Any, received: list[int]) -> None:
     """Ask HiGHS to stop (status ``kInterrupt``) at its next interrupt check after a signal."""
     if not hasattr(h, "cbSimplexInterrupt"):  # highspy < 1.8
         return
 
-    def interrupt(event: object) -> None:
+    def interrupt(event: Any) -> None:
         if received:
             event.interrupt()
 

@@ -41,7 +41,7 @@ def from_highs(status: object) -> SolverStatus:
         s.kUnboundedOrInfeasible: SolverStatus.INFEASIBLE,
         s.kTimeLimit: SolverStatus.TIME_LIMIT,
         s.kInterrupt: SolverStatus.INTERRUPTED,
-        s.kHighsInterrupt: SolverStatus.INTERRUPTED,
+        s.kHighsInterrupt: SolverStatus.INTERRUPTED,  # type: ignore[attr-defined]  # not in the stub
     }
     return table.get(status, SolverStatus.UNKNOWN)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -103,7 +103,8 @@ class MismatchMonitor:
         stated /= stated.sum(axis=-1, keepdims=True)  # exact rows: Λ_n is then a martingale
         stated.setflags(write=False)
         self._stated = stated
-        live = np.broadcast_to(~model.terminal[:, None], stated.shape[:2])
+        terminal = cast(np.ndarray, model.terminal)  # an array once the model is built
+        live = np.broadcast_to(~terminal[:, None], stated.shape[:2])
         #: (S̄, A): the pairs with a statistical test (non-terminal, >= 2 possible blocks).
         self.tested = live & ((stated > 0).sum(axis=-1) >= 2)
         self.tested.setflags(write=False)
@@ -244,7 +245,7 @@ class MismatchMonitor:
         ``"robust"``) and is kept in :attr:`detections`; ``"raise"`` raises
         :class:`ModelMismatchError` naming all.
         """
-        mismatches = self._transition_mismatches(counts)
+        mismatches: list[Any] = self._transition_mismatches(counts)
         mismatches += self._cost_mismatches() + self._start_mismatches()
         new = [m for m in mismatches if m.key not in self._detections]
         for m in new:
@@ -370,7 +371,7 @@ class MismatchMonitor:
         if self.initial is not None:
             for b in np.flatnonzero(blocks):
                 if self._mu_bar[b] > 0:  # else already certain evidence against μ̄
-                    members = self._blocks.members(b)
+                    members = self._blocks.members(int(b))
                     found += self._start_test(int(b), members, self._start_counts[members],
                                               self._within[members],
                                               bool(self._within_tested[b]),

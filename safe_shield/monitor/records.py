@@ -246,7 +246,8 @@ class StartMismatch(_Persisted):
                 f"(false-alarm probability <= {self.significance:g} over the whole run)")
 
 
-_RECORDS = {kind.kind: kind for kind in (ModelMismatch, CostMismatch, StartMismatch)}
+_RECORDS: dict[object, type[_Persisted]] = {
+    kind.kind: kind for kind in (ModelMismatch, CostMismatch, StartMismatch)}
 
 
 def saved_detections(value: object) -> dict[tuple, Any]:
