@@ -10,7 +10,7 @@ would poison every later confidence set (``docs/design.md §6``).
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -144,7 +144,7 @@ class TerminalFlags:
         """The env ``env_name`` ended an episode with terminated=True on entering ``state``:
         warn if the model does not call ``state`` terminal and this is its first time."""
         model = self.model
-        if model.terminal[model.phi[state]] or self._warned[state]:
+        if cast(np.ndarray, model.terminal)[model.phi[state]] or self._warned[state]:
             return
         self._warned[state] = True
         warnings.warn(

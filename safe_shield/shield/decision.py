@@ -144,7 +144,7 @@ def decide(proposal: np.ndarray | None, certificate: Certificate | None, fallbac
         return EpisodePlan(policy, proposal, mode, worst, weight, certificate, fallback,
                            fallback_cost)
 
-    if certificate is None:
+    if certificate is None or proposal is None:  # both or neither (checked above)
         return plan(fallback, EpisodeMode.FALLBACK, fallback_cost, 0.0)
     worst = certificate.worst_case_cost
     if certificate.certified:

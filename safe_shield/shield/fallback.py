@@ -48,7 +48,9 @@ __all__ = [
 class ShieldState(Protocol):
     """What a fallback reads from the shield (a :class:`~safe_shield.shield.SafeWrapper`)."""
 
-    counts: TransitionCounts
+    @property
+    def counts(self) -> TransitionCounts: ...
+
     initial: np.ndarray | None
     #: Whether Ξ is intersected with the known block sums (then LP4 is planned by DP).
     tighten: bool

@@ -200,7 +200,8 @@ def _statistics(value: object) -> ShieldStatistics:
     names = [f.name for f in dataclass_fields(ShieldStatistics) if f.name not in _LATER]
     fields("statistics", value, names, optional=_LATER)
     value = {**dict.fromkeys(_LATER, 0), **value}  # type: ignore[dict-item]
-    numbers = {name: integer(f"statistics.{name}", value[name]) for name in _COUNTERS}
+    numbers: dict[str, Any] = {name: integer(f"statistics.{name}", value[name])
+                               for name in _COUNTERS}  # then the two float sums
     numbers["cumulative_cost"] = real("statistics.cumulative_cost", value["cumulative_cost"],
                                       low=0.0)  # costs are >= 0
     numbers["cumulative_reward"] = real("statistics.cumulative_reward",

@@ -51,10 +51,6 @@ class Member(Protocol):
     def take_state(self, saved: CheckedState) -> None:
         """Take the copy's own part of a checked state."""
 
-    def require_between_episodes(self, *, unstepped: bool = False) -> None:
-        """Raise unless no episode is in progress (or, with ``unstepped``, none has
-        stepped)."""
-
 
 class SharedStatistics:
     """What N copies of one env learn from data, in one store: pass it to each copy as

@@ -184,7 +184,7 @@ class SafeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.initial = None if initial is None else checked_initial(initial, model)
         #: The model's terminal states on the ground (φ⁻¹ of the abstract ones): the only
         #: rows of Ξ pinned to a self-loop.
-        self.terminal = model.terminal[model.phi]
+        self.terminal = np.asarray(model.terminal)[model.phi]  # an array once the model is built
         self._flags = TerminalFlags(model)
         for name, flag in (("mixing", mixing), ("masking", masking), ("tighten", tighten)):
             if not isinstance(flag, (bool, np.bool_)):
