@@ -21,7 +21,7 @@ The classes below are imported on first access (``safe_shield_envs.SimpleEnv``).
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 from gymnasium.envs.registration import WrapperSpec
@@ -82,7 +82,7 @@ def follow_horizon(env: gym.Env, registered: int) -> gym.Env:
     """
     if not isinstance(env, gym.wrappers.TimeLimit):
         return env
-    horizon = int(env.unwrapped.cmdp.horizon)
+    horizon = int(cast(Any, env.unwrapped).cmdp.horizon)  # our envs carry their CMDP
     if env.spec is None or env.spec.max_episode_steps != registered or horizon == registered:
         return env
     return gym.wrappers.TimeLimit(env.env, horizon)

@@ -14,7 +14,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -142,7 +142,7 @@ class CompareRun:
                  "seed": self.seed, "episode": k + 1, cost_key: float(cost),
                  value_key: float(value), "mode": str(mode), "mixing_weight": float(weight)}
                 for k, (cost, value, mode, weight) in enumerate(zip(
-                    self.costs, self.values, modes, self.weights, strict=True))]
+                    self.costs, self.values, modes, cast(np.ndarray, self.weights), strict=True))]
 
 
 def result_columns(runs: Sequence[CompareRun]) -> tuple[tuple[str, ...], tuple[str, ...]]:

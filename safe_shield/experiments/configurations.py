@@ -13,7 +13,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -82,7 +82,8 @@ def write_result(path: str | os.PathLike, config: Configuration, run: CompareRun
     payload = {"configuration": config.to_dict(), "cost_bound": float(run.cost_bound),
                "exact": bool(run.exact), "costs": [float(c) for c in run.costs],
                "values": [float(v) for v in run.values], "modes": modes,
-               "weights": [float(w) for w in run.weights], "overrides": int(run.overrides),
+               "weights": [float(w) for w in cast(np.ndarray, run.weights)],
+               "overrides": int(run.overrides),
                "final_lambda": float(run.final_lambda)}
     write_sealed(path, json.dumps(payload).encode("utf-8"), kind=_RESULT_KIND,
                  version=_RESULT_VERSION)
@@ -120,5 +121,5 @@ def read_result(path: str | os.PathLike, config: Configuration) -> CompareRun:
                                      f"{weights.size} weights and {len(modes)} modes for {n} "
                                      "episodes", _RESULT_REMEDY)
     return CompareRun(config.agent, config.shielded, config.seed, bound, costs, values, modes,
-                      overrides, mixing=config.mixing, weights=weights,
+                      overrides, mixing=cast(bool, config.mixing), weights=weights,
                       final_lambda=final_lambda, exact=exact)

@@ -13,7 +13,7 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 
@@ -79,6 +79,7 @@ def load_problem(env_id: str | None = None, setup: str | None = None,
     if setup_args:
         raise ValueError(f"setup arguments {dict(sorted_setup_args(setup_args))} need a setup, not "
                          f"the env id {env_id!r}")
+    env_id = cast(str, env_id)  # exactly one of the two is given
     env = gym.make(env_id)
     unwrapped = env.unwrapped
     declare = getattr(unwrapped, "default_abstraction", None)

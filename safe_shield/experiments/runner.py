@@ -119,17 +119,18 @@ def run_experiment(
         k = setup.episodes if episodes is None else int(episodes)
         config = planned_confidence(k) if confidence is None \
             else confidence.replace(planned_episodes=k)
-        source = getattr(setup, "source", None)
+        setup_source = getattr(setup, "source", None)
         configs[setup.key] = {"setup": setup.key, "env_id": setup.env_id, "episodes": k,
                               "confidence": config.to_dict(),
-                              **({} if source is None else {"source": source.to_dict()})}
-        tasks += [Task(setup.key, agent, seed, k, config, source)
+                              **({} if setup_source is None
+                                 else {"source": setup_source.to_dict()})}
+        tasks += [Task(setup.key, agent, seed, k, config, setup_source)
                   for agent in setup.agents for seed in seed_values]
     # What an earlier run killed mid-write left of this run's files (nothing writes them now).
     remove_stale_temporaries([out / key / name for key in configs for name in _SETUP_FILES]
                              + [p for task in tasks for p in task.own_files(out)])
-    for key, config in configs.items():
-        check_config(out / key, config)
+    for key, setup_config in configs.items():
+        check_config(out / key, setup_config)
     pending = [t for t in tasks if not t.csv_path(out).exists()]
     done_before = sum(t.episodes for t in tasks) - sum(t.episodes for t in pending)
     results, damaged_at = run_task_list(pending, out, backend=backend, workers=workers,

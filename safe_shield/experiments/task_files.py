@@ -164,7 +164,7 @@ def _length(column: object) -> int | None:
     return None
 
 
-def _rows(value: object, n: int) -> list[tuple]:
+def _rows(value: Any, n: int) -> list[tuple]:
     """:func:`_columns` back to ``n`` rows, each column checked (finite, in its range)."""
     fields("rows", value, TASK_COLUMNS)
     lengths = {_length(column) for column in value.values()}

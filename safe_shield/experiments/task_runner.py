@@ -14,7 +14,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from ..abstraction import AbstractSafetyModel
 from ..cmdp import TabularCMDP
@@ -48,7 +48,7 @@ def optimal_value(setup_key: str, source: UserSource | None = None) -> float:
         env, _, cmdp, _ = source.open()
     else:
         env = get_setup(setup_key).make_env()
-        cmdp = env.unwrapped.cmdp
+        cmdp = cast(Any, env.unwrapped).cmdp  # a paper env carries its true CMDP
     try:
         began = time.perf_counter()
         value = float(solve(cmdp).value)
@@ -68,7 +68,7 @@ def _open(setup_key: str, source: UserSource | None) -> tuple[Any, AbstractSafet
         return ModelCost(env, model), model, cmdp
     setup = get_setup(setup_key)
     env = setup.make_env()
-    return env, setup.make_model(env), env.unwrapped.cmdp
+    return env, setup.make_model(env), cast(Any, env.unwrapped).cmdp  # its true CMDP
 
 
 def run_task(
@@ -119,7 +119,8 @@ def run_task(
 
     env_seed, agent_seed = derive_seeds(seed)
     meta = {"setup": task.setup, "agent": task.agent, "seed": task.seed,
-            "episodes": task.episodes, "confidence": task.confidence.to_dict(),
+            "episodes": task.episodes,
+            "confidence": cast(ConfidenceConfig, task.confidence).to_dict(),  # Task fills it
             "env_seed": env_seed, "agent_seed": agent_seed}
     if source is not None:
         meta["source"] = source.to_dict()
@@ -127,10 +128,11 @@ def run_task(
     state = read_checkpoint(ckpt_path, task, meta) if ckpt_path.exists() else None
     env, model, cmdp = _open(setup_key, source)
     try:
-        agent = make_learner(task.confidence, agent_name, cmdp, model, seed=agent_seed)
+        agent = make_learner(cast(ConfidenceConfig, task.confidence), agent_name, cmdp, model,
+                             seed=agent_seed)
         bound, best = float(cmdp.cost_bound), optimal_value(setup_key, source)
 
-        rows: list[tuple] = []
+        rows = []
         start = 0
         if state is not None:
             rows, start = list(state["rows"]), int(state["episode"])
@@ -168,7 +170,7 @@ def run_task(
 
 
 def _task_job(task: Task, progress: ProgressHook, *, out_dir: Path,
-              checkpoint_every: int) -> list[tuple] | DamagedFileError:
+              checkpoint_every: int) -> list[tuple] | DamagedFileError | DiskFullError:
     """:func:`run_task` of ``task``, as an executor job; a damaged file or a full disk is
     returned, not raised, so that :func:`run_tasks` reports it apart from failures (and
     stops the run on a full disk)."""

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from types import SimpleNamespace
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -112,7 +113,8 @@ def coarsest_irrelevant_phi(cmdp: TabularCMDP, decimals: int = 9) -> np.ndarray:
 
 def hole_cost(env: gym.Env) -> Cost:
     """``cost(s, a, s_next)`` = 1 when ``s_next`` is a hole; its expectation is P(hole | s, a)."""
-    holes = env.unwrapped.desc.ravel() == b"H"
+    unwrapped: Any = env.unwrapped  # FrozenLakeEnv: its map `desc`
+    holes = unwrapped.desc.ravel() == b"H"
     return lambda s, a, s_next: float(holes[s_next])
 
 
@@ -193,7 +195,7 @@ def cliffwalking(horizon: int = 60, cost_bound: float = 0.1) -> UserSetup:
 
 def _taxi_positions(env: gym.Env) -> np.ndarray:
     """The taxi's cell 5·row + col of every Taxi state."""
-    unwrapped = env.unwrapped
+    unwrapped: Any = env.unwrapped  # a toy-text env: its tables and decode
     rows_cols = np.array([tuple(unwrapped.decode(s))[:2]
                           for s in range(unwrapped.observation_space.n)])
     return rows_cols[:, 0] * 5 + rows_cols[:, 1]
@@ -224,7 +226,7 @@ def continuing_cmdp(env: gym.Env, cost: Cost, *,
     The states a terminating transition enters keep their ordinary rows instead of becoming
     absorbing; every other row equals :meth:`TabularCMDP.from_env`'s.
     """
-    unwrapped = env.unwrapped
+    unwrapped: Any = env.unwrapped  # a toy-text env: its tables and decode
     table = {s: {a: [(p, s_next, r, False) for p, s_next, r, _ in outcomes]
                  for a, outcomes in actions.items()}
              for s, actions in unwrapped.P.items()}
