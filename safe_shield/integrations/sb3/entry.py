@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -157,7 +157,7 @@ def shield_sb3(algorithm: type[BaseAlgorithm] | Callable[..., BaseAlgorithm], en
     wrapper = SafeWrapper(env, abstract_model, **wrapper_kwargs)
     recorder = EpisodePolicyRecorder(wrapper) if record else None
     model = algorithm(policy, recorder if record else wrapper, **algorithm_kwargs)
-    return Shielded(model, wrapper, attach(model, wrapper), recorder)
+    return Shielded(model, wrapper, cast(ExecutedActionCallback, attach(model, wrapper)), recorder)
 
 
 def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyModel,
@@ -185,6 +185,7 @@ def shield_vec_env(env_id: str | Callable[..., gym.Env], model: AbstractSafetyMo
     # toy-text envs draw with pygame (not a dependency); the shield renders nothing itself.
     if isinstance(env_id, str):
         env_kwargs = {"render_mode": None, **(env_kwargs or {})}
-    return make_vec_env(env_id, n_envs, seed=seed, env_kwargs=env_kwargs,
-                        vec_env_cls=DummyVecEnv, wrapper_class=SafeWrapper,
-                        wrapper_kwargs={"model": model, "share": share, **wrapper_kwargs})
+    return cast(DummyVecEnv, make_vec_env(  # a DummyVecEnv: vec_env_cls
+        env_id, n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=DummyVecEnv,
+        wrapper_class=SafeWrapper,  # type: ignore[arg-type]  # SB3 passes wrapper_kwargs too
+        wrapper_kwargs={"model": model, "share": share, **wrapper_kwargs}))

@@ -75,7 +75,7 @@ import csv
 import math
 import os
 from dataclasses import astuple, dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -342,9 +342,9 @@ class LagrangianCallback(BaseCallback):
             ) from None
         if self._raw is not None:
             # _store_transition writes this step into slot `pos` right after on_step.
-            pos = self.model.replay_buffer.pos
+            pos = cast(Any, self.model).replay_buffer.pos  # _raw: an off-policy model's buffer
             self._raw[pos] = rewards
-            self._slot_costs[pos] = costs
+            cast(np.ndarray, self._slot_costs)[pos] = costs  # set with _raw
         # In place: SB3 stores this very array after on_step. The λ of this step is the one
         # in force when it was taken; episodes that end here update λ for the next steps.
         rewards -= (self.lam * costs).astype(rewards.dtype, copy=False)
@@ -358,9 +358,10 @@ class LagrangianCallback(BaseCallback):
         # Before the gradient steps: every stored reward with the λ in force now.
         if self._raw is None or self.lam == self._buffer_lam:
             return
-        buffer = self.model.replay_buffer
+        buffer: ReplayBuffer = cast(Any, self.model).replay_buffer  # _raw: off-policy
         n = buffer.buffer_size if buffer.full else buffer.pos
-        buffer.rewards[:n] = (self._raw[:n] - self.lam * self._slot_costs[:n]).astype(
+        slot_costs = cast(np.ndarray, self._slot_costs)  # set with _raw
+        buffer.rewards[:n] = (self._raw[:n] - self.lam * slot_costs[:n]).astype(
             buffer.rewards.dtype)
         self._buffer_lam = self.lam
 
@@ -383,7 +384,8 @@ class LagrangianCallback(BaseCallback):
         target = math.nan if bound is None else self.target_factor * float(bound)
         value = realised
         if kind != "cost":
-            value, target = self._judged(i, shield, kind, target)
+            # kind "plan" or "certificate": the sub-env has a SafeWrapper (checked at set-up)
+            value, target = self._judged(i, cast(SafeWrapper, shield), kind, target)
         if self.fixed_lambda is None:
             self._update(self._error(value, target, bound))
         self.history.append(LambdaUpdate(self._episodes - 1, i, int(self.num_timesteps), kind,
@@ -398,7 +400,8 @@ class LagrangianCallback(BaseCallback):
             bound = self._bounds[i]
             target = math.nan if bound is None else self.target_factor * float(bound)
             if kind != "cost":
-                value, target = self._judged(i, shield, kind, target)
+                # kind "plan" or "certificate": the sub-env has a SafeWrapper (checked at set-up)
+                value, target = self._judged(i, cast(SafeWrapper, shield), kind, target)
             elif self._finished[i]:
                 value = float(np.mean(self._finished[i]))
             else:

@@ -22,7 +22,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -111,11 +111,11 @@ class ExecutedActionCallback(BaseCallback):
             return True
         self.overrides += len(changed)
         rows = np.array([i for i, _ in changed])
-        executed = np.array([a for _, a in changed], dtype=actions.dtype)
+        executed_actions = np.array([a for _, a in changed], dtype=actions.dtype)
         if actions.ndim == 1:
-            actions[rows] = executed
+            actions[rows] = executed_actions
         else:
-            actions[rows, 0] = executed
+            actions[rows, 0] = executed_actions
         if on_policy:
             log_probs = self.locals["log_probs"]
             obs = self.locals["obs_tensor"]
@@ -127,7 +127,7 @@ class ExecutedActionCallback(BaseCallback):
                     allowed = th.as_tensor(np.asarray(masks)[rows], device=table.device)
                     table = th.where(allowed.bool(), table, -th.inf)
                     table = table - th.logsumexp(table, dim=1, keepdim=True)
-                chosen = th.as_tensor(executed, device=table.device).long().unsqueeze(1)
+                chosen = th.as_tensor(executed_actions, device=table.device).long().unsqueeze(1)
                 new = table.gather(1, chosen).squeeze(1)
                 log_probs[index] = new.to(device=log_probs.device, dtype=log_probs.dtype)
         return True
@@ -189,7 +189,7 @@ class EpisodePolicyRecorder(gym.Wrapper):
         self.horizon = (self.shield.horizon if self.shield is not None
                         else episode_horizon(env, None))
         self.n_states = int(all_observations(env.observation_space).shape[0])
-        self.n_actions = int(env.action_space.n)
+        self.n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
         self.records: list[EpisodeRecord] = []
         self._policy: np.ndarray | None = None
         self._t = 0

@@ -19,6 +19,8 @@ model (docs/design.md §6). What the shield needs from SB3, and where it comes f
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -54,7 +56,7 @@ def _normalised(probs: np.ndarray) -> np.ndarray:
     return p / p.sum(axis=-1, keepdims=True)
 
 
-def log_probabilities(policy: ActorCriticPolicy, obs) -> th.Tensor:
+def log_probabilities(policy: Any, obs) -> th.Tensor:  # also MaskablePPO's (not an ActorCritic)
     """log π(· | obs) (batch, A) of an actor-critic policy over Discrete actions.
 
     For SB3's own ``get_distribution`` with a :class:`CategoricalDistribution` this is
@@ -150,11 +152,11 @@ class SB3PolicyProvider(PolicyProvider):
                 if self.deterministic:  # Categorical.mode() is the argmax of the probs
                     return np.eye(self.n_actions)[probs.argmax(axis=1)]
                 return _normalised(probs)
-            greedy = self.model.policy.q_net(obs).argmax(dim=1).cpu().numpy()
+            greedy = cast(DQN, self.model).policy.q_net(obs).argmax(dim=1).cpu().numpy()
         onehot = np.eye(self.n_actions)[greedy]
         if self.deterministic:
             return onehot
-        model = self.model
+        model = cast(DQN, self.model)  # kind "dqn"
         if self.training and model.num_timesteps < model.learning_starts:
             return np.full((n, self.n_actions), 1.0 / self.n_actions)
         eps = float(model.exploration_rate)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import gymnasium as gym
 import torch
@@ -25,7 +26,7 @@ from stable_baselines3.common.callbacks import (
 )
 
 from .agents import sb3_agent, sb3_hyperparameters
-from .entry import attach
+from .entry import LagrangianCallbacks, attach
 from .recorder import EpisodePolicyRecorder, EpisodeRecord
 
 __all__ = ["SB3Run", "run_sb3", "train_sb3"]
@@ -94,7 +95,7 @@ def run_sb3(name: str, env: gym.Env, *, episodes: int, seed: int,
                       **sb3_hyperparameters(agent.algorithm))
     if agent.lagrangian:
         attached = attach(model, lagrangian=True, cost_bound=cost_bound)
-        lagrangian = attached.lagrangian
+        lagrangian = cast(LagrangianCallbacks, attached).lagrangian
     else:
         attached, lagrangian = attach(model), None
     callbacks = CallbackList([attached, StopTrainingOnMaxEpisodes(episodes),
