@@ -81,7 +81,8 @@ class SafeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             it (:mod:`~safe_shield.shield.masks`, ``docs/design.md §6.9``): each cell (t, s)
             gets the set of actions such that any caller taking only those has worst case
             <= ĉ over Ξ; the episode (mode ``"masked"``) runs the caller's action where its
-            set holds it, else the cell's least-cost action. A learner then learns inside the
+            set holds it, else π_A's action there if the set holds it, else the cell's
+            least-cost action. A learner then learns inside the
             shield, every episode, rather than from π_A's episodes; :meth:`action_masks` gives
             the current cell's set. It takes the place of mixing; a certified proposal still
             runs unmasked, and when no sets are certified the episode runs π_A. Default off.
@@ -643,6 +644,8 @@ class SafeWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.statistics = saved.statistics
         self.rng.bit_generator.state = saved.rng
         saved.restore()
+        # Sets certified on the data this wrapper had before are no part of the loaded run.
+        self._masking_sets = None
         self._done = True
 
     def save(self, path: str | os.PathLike) -> None:

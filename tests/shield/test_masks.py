@@ -257,3 +257,22 @@ def test_masked_episodes_are_saved_and_an_older_state_reads_as_none(tmp_path) ->
     older.load_state_dict({**state, "statistics": statistics})
     assert older.statistics.masked_episodes == 0
     assert older.statistics.fallback_episodes == 3
+
+
+def test_a_loaded_state_is_masked_with_sets_certified_on_its_own_data(tmp_path) -> None:
+    """A wrapper that masked on its own data and then loads another run's state re-certifies
+    its sets on the loaded data at the next reset."""
+    env, model = factored()
+    provider = TableProvider(random_table(np.random.default_rng(0),
+                                          (model.horizon, model.n_states, model.n_actions)))
+    fresh = SafeWrapper(env, model, provider, masking=True, seed=0)
+    fresh.save(tmp_path / "empty.state")
+    busy = SafeWrapper(factored()[0], model, provider, masking=True, seed=0)
+    play(busy, provider.act, 30, seed=None)
+    before = busy.episode_plan.action_sets.allowed
+    busy.load(tmp_path / "empty.state")
+    play(busy, provider.act, 1, seed=None)
+    play(fresh, provider.act, 1, seed=None)
+    assert busy.episode_plan.action_sets.allowed is not before  # certified afresh
+    np.testing.assert_array_equal(busy.episode_plan.action_sets.allowed,
+                                  fresh.episode_plan.action_sets.allowed)
